@@ -1,0 +1,174 @@
+"""The ``curate`` command line: a thin click layer over the stages.
+
+Every command takes a recipe file and command-line overrides (``--set key.path=value``
+and a few named shortcuts). Global options may be given before or after the command.
+Exit codes: 0 all done, 2 bad recipe/arguments or unusable output (nothing done),
+3 the stage finished but some units failed (see the printed summary and errors.parquet).
+"""
+from __future__ import annotations
+
+import functools
+import logging
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .recipe import RecipeError
+from .stage import EXIT_USAGE, RunOptions, StageError, StageReport
+
+
+@dataclass
+class Globals:
+    address: str | None = None
+    num_cpus: int | None = None
+    overwrite: bool = False
+    strict: bool = False
+    verbosity: int = 0  # -1 quiet, 0 normal, 1 verbose
+
+
+_GLOBAL_NAMES = ("address", "num_cpus", "overwrite", "strict", "quiet", "verbose")
+
+
+def _global_options(f, top: bool = False):
+    """The global options; on a subcommand they override the group's."""
+    d = (lambda v: v) if top else (lambda v: None)
+    f = click.option("--verbose", "-v", is_flag=True, default=d(False), help="Debug logging.")(f)
+    f = click.option("--quiet", "-q", is_flag=True, default=d(False), help="Only warnings and the summary.")(f)
+    f = click.option("--strict", is_flag=True, default=d(False), help="Stop at the first failed unit.")(f)
+    f = click.option("--overwrite", is_flag=True, default=d(False),
+                     help="Redo finished units and replace existing output.")(f)
+    f = click.option("--num-cpus", type=click.IntRange(1), default=None,
+                     help="CPUs for a local Ray start (default: all).")(f)
+    f = click.option("--address", default=None, metavar="ADDR",
+                     help="Ray cluster address ('auto' or host:port); default: start Ray locally "
+                          "(bound to 127.0.0.1), or $RAY_ADDRESS.")(f)
+    return f
+
+
+def _merge_globals(ctx: click.Context, kw: dict) -> Globals:
+    g: Globals = ctx.find_root().obj or Globals()
+    vals = {k: kw.pop(k) for k in _GLOBAL_NAMES}
+    merged = Globals(
+        address=vals["address"] or g.address, num_cpus=vals["num_cpus"] or g.num_cpus,
+        overwrite=bool(vals["overwrite"]) or g.overwrite, strict=bool(vals["strict"]) or g.strict,
+        verbosity=-1 if vals["quiet"] else 1 if vals["verbose"] else g.verbosity)
+    _setup_logging(merged.verbosity)
+    return merged
+
+
+def _setup_logging(verbosity: int) -> None:
+    level = {-1: logging.WARNING, 0: logging.INFO, 1: logging.DEBUG}[verbosity]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
+
+
+def command(name: str, **kw):
+    """A subcommand with the global options and uniform error handling."""
+
+    def deco(f):
+        @main.command(name, **kw)
+        @_global_options
+        @click.pass_context
+        @functools.wraps(f)
+        def wrapper(ctx, **params):
+            g = _merge_globals(ctx, params)
+            try:
+                return f(g, **params)
+            except (RecipeError, StageError) as exc:
+                click.echo(f"error: {exc}", err=True)
+                sys.exit(EXIT_USAGE)
+
+        return wrapper
+
+    return deco
+
+
+def run_options(g: Globals) -> RunOptions:
+    return RunOptions(overwrite=g.overwrite, strict=g.strict, quiet=g.verbosity < 0, verbose=g.verbosity > 0)
+
+
+def start_ray(g: Globals) -> None:
+    from .raycluster import init_ray
+
+    init_ray(address=g.address, num_cpus=g.num_cpus)
+
+
+def finish(report: StageReport) -> None:
+    click.echo(report.line(), err=True)
+    if report.exit_code:
+        sys.exit(report.exit_code)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="curate")
+@functools.partial(_global_options, top=True)
+@click.pass_context
+def main(ctx, address, num_cpus, overwrite, strict, quiet, verbose):
+    """Curate robot-learning video datasets with the World Value Model (WVM).
+
+    ingest → (train) → score → filter, plus bench; see README.md.
+    """
+    ctx.obj = Globals(address, num_cpus, overwrite, strict, -1 if quiet else 1 if verbose else 0)
+
+
+def _source_spec(spec: str) -> dict:
+    if ":" not in spec:
+        raise RecipeError(f"--source {spec!r}: expected FORMAT:PATH, e.g. roboreward:/data/rr")
+    fmt, path = spec.split(":", 1)
+    name = re.sub(r"[^A-Za-z0-9_-]+", "_", Path(path.rstrip("/")).name).strip("_") or fmt
+    return {"name": name, "format": fmt, "path": path}
+
+
+def load_recipe(recipe_path, overrides, *, out=None, sources=(), fps=None, resolution=None) -> dict:
+    """A recipe file and/or command-line sources, with the overrides applied, validated."""
+    from . import recipe as rcp
+
+    if recipe_path is None and not sources:
+        raise RecipeError("give a recipe file or at least one --source FORMAT:PATH")
+    raw = rcp.read_raw(recipe_path) if recipe_path else {}
+    raw["sources"] = list(raw.get("sources") or []) + [_source_spec(s) for s in sources]
+    if out:
+        raw["output"] = out
+    if fps is not None:
+        for s in raw["sources"]:
+            if isinstance(s, dict):
+                s["fps"] = fps
+    if resolution:
+        raw["resolution"] = list(resolution)
+    return rcp.load(None, list(overrides), base=raw)
+
+
+recipe_argument = click.argument("recipe", required=False, type=click.Path(exists=True, dir_okay=False))
+set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                          help="Override a recipe value, e.g. --set sources[0].fps=3 (repeatable).")
+
+
+@command("ingest")
+@recipe_argument
+@click.option("--source", "sources", multiple=True, metavar="FORMAT:PATH",
+              help="Add a source without a recipe: lerobot|egodex|roboreward|videofolder:PATH.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Target fps of every source.")
+@click.option("--resolution", nargs=2, type=click.IntRange(16, 4096), default=None, metavar="W H")
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
+@set_option
+def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
+    """Catalog sources, resample to the target fps and store frames (RECIPE: a YAML recipe)."""
+    from .stages.ingest import IngestStage, ingest_out_dir
+
+    r = load_recipe(recipe, overrides, out=out, sources=sources, fps=fps, resolution=resolution)
+    start_ray(g)
+    finish(_run(IngestStage(ingest_out_dir(r), r), g))
+
+
+def _run(stage, g: Globals) -> StageReport:
+    from .stage import run_stage
+
+    return run_stage(stage, run_options(g))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,124 @@
+"""The frame store: resampled, resized episode frames in WebDataset shards.
+
+One tar per ingest unit (``frames/<unit>.tar``), one sample per episode (key =
+``episode_key``, which has no dots):
+
+* ``<key>.json``  — episode_key, dataset, task_key, fps, n_frames, width, height, and
+  per resampled frame its ``source_index`` and ``timestamp`` (seconds in the episode);
+* ``<key>.frames.safetensors`` — ``jpeg`` (uint8, the JPEG files concatenated) and
+  ``offsets`` (int64 [n_frames + 1]): frame i is ``jpeg[offsets[i]:offsets[i+1]]``.
+
+JPEG keeps the store ~10× smaller than raw pixels (paper scale: ~10M frames at 256²);
+encoding is deterministic, and tar headers carry no time or owner, so a rerun writes
+byte-identical shards. The layout is described in ``schemas/framestore.schema.json``.
+"""
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+
+def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
+    ti = tarfile.TarInfo(name)
+    ti.size, ti.mtime, ti.mode, ti.uid, ti.gid, ti.uname, ti.gname = size, 0, 0o644, 0, 0, "", ""
+    return ti
+
+
+class ShardWriter:
+    """Writes samples into one tar (the caller makes the file atomic)."""
+
+    def __init__(self, path: str | Path):
+        self._tar = tarfile.open(path, "w", format=tarfile.USTAR_FORMAT)
+
+    def add(self, key: str, members: dict[str, bytes]) -> None:
+        if "." in key or "/" in key:
+            raise ValueError(f"sample key {key!r} must not contain dots or slashes")
+        for ext, data in members.items():
+            self._tar.addfile(_tarinfo(f"{key}.{ext}", len(data)), io.BytesIO(data))
+
+    def close(self) -> None:
+        self._tar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class JpegAccumulator:
+    """Collects frames as JPEG bytes while an episode streams through (memory ∝ bytes)."""
+
+    def __init__(self, quality: int = 95):
+        self.quality = quality
+        self.chunks: list[bytes] = []
+        self.source_index: list[int] = []
+        self.timestamp: list[float] = []
+
+    def add(self, image_rgb: np.ndarray, source_index: int, timestamp: float) -> None:
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", image_rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        self.chunks.append(buf.tobytes())
+        self.source_index.append(int(source_index))
+        self.timestamp.append(float(timestamp))
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def safetensors_bytes(self) -> bytes:
+        import torch
+        from safetensors.torch import save
+
+        sizes = np.fromiter((len(c) for c in self.chunks), dtype=np.int64, count=len(self.chunks))
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        jpeg = np.frombuffer(b"".join(self.chunks), dtype=np.uint8).copy()
+        return save({"jpeg": torch.from_numpy(jpeg), "offsets": torch.from_numpy(offsets)})
+
+
+def decode_frames(frames_member: bytes, indices=None) -> np.ndarray:
+    """``<key>.frames.safetensors`` bytes → uint8 RGB frames [n, H, W, 3]."""
+    import cv2
+    from safetensors.numpy import load
+
+    d = load(frames_member)
+    jpeg, offsets = d["jpeg"], d["offsets"]
+    idx = range(len(offsets) - 1) if indices is None else indices
+    out = []
+    for i in idx:
+        img = cv2.imdecode(jpeg[offsets[i]:offsets[i + 1]], cv2.IMREAD_COLOR)
+        out.append(img[:, :, ::-1])
+    return np.stack(out) if out else np.zeros((0, 0, 0, 3), np.uint8)
+
+
+def iter_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
+    """Group a tar's members by key, in file order: {"__key__": key, ext: bytes, ...}."""
+    current: dict[str, bytes] | None = None
+    with tarfile.open(shard, "r") as tar:
+        for m in tar:
+            if not m.isfile():
+                continue
+            base = m.name.rsplit("/", 1)[-1]
+            key, ext = base.split(".", 1)
+            if current is None or current["__key__"] != key:
+                if current is not None:
+                    yield current
+                current = {"__key__": key}
+            current[ext] = tar.extractfile(m).read()
+    if current is not None:
+        yield current
+
+
+def read_episode(frames_dir: str | Path, shard: str, episode_key: str) -> tuple[dict, np.ndarray]:
+    """(metadata json, frames [T, H, W, 3]) of one episode in the frame store."""
+    for s in iter_samples(Path(frames_dir) / shard):
+        if s["__key__"] == episode_key:
+            return json.loads(s["json"]), decode_frames(s["frames.safetensors"])
+    raise KeyError(f"episode {episode_key} not in {shard}")

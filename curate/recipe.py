@@ -1,0 +1,134 @@
+"""Recipes: one YAML file that drives every stage, validated before any work starts."""
+from __future__ import annotations
+
+import copy
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SCHEMA_DIR = Path(__file__).parent / "schemas"
+
+
+class RecipeError(ValueError):
+    """A recipe that cannot be used; the message names the key and the problem."""
+
+
+def schema(name: str) -> dict:
+    return json.loads((SCHEMA_DIR / name).read_text())
+
+
+def _where(path) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+
+
+def validate(recipe: Any) -> dict:
+    """Validate against ``schemas/recipe.schema.json`` and fill defaults; raise RecipeError."""
+    import jsonschema
+
+    if not isinstance(recipe, dict):
+        raise RecipeError(f"recipe: expected a mapping at the top level, got {type(recipe).__name__}")
+    validator = jsonschema.Draft202012Validator(schema("recipe.schema.json"))
+    errs = sorted(validator.iter_errors(recipe), key=lambda e: list(e.absolute_path))
+    if errs:
+        lines = [f"recipe error at {_where(e.absolute_path)}: {e.message}" for e in errs[:10]]
+        raise RecipeError("\n".join(lines))
+    names = [s["name"] for s in recipe["sources"]]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise RecipeError(f"recipe error at sources: dataset names must be unique, repeated: {', '.join(dup)}")
+    return with_defaults(recipe)
+
+
+def with_defaults(recipe: dict) -> dict:
+    r = copy.deepcopy(recipe)
+    r.setdefault("seed", 0)
+    r.setdefault("resolution", [256, 256])
+    for s in r["sources"]:
+        s.setdefault("fps", 2.0)
+        s.setdefault("camera", None)
+        s.setdefault("splits", ["train"])
+        s.setdefault("embodiment", None)
+        s.setdefault("action_chunk", 10)
+        s.setdefault("holdout", {"rule": "none"})
+        s["holdout"].setdefault("fraction", 0.05)
+        s["holdout"].setdefault("seed", 0)
+    ing = r.setdefault("ingest", {})
+    ing.setdefault("episodes_per_shard", 64)
+    ing.setdefault("frame_quality", 95)
+    for section in ("encode", "model", "train", "score", "filter", "bench"):
+        r.setdefault(section, {})
+    return r
+
+
+def read_raw(path: str | Path) -> dict:
+    """The recipe file as a mapping (``yaml.safe_load``), not yet validated."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise RecipeError(f"recipe {path}: cannot read: {exc.strerror}") from exc
+    try:
+        loaded = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise RecipeError(f"recipe {path}: not valid YAML: {exc}") from exc
+    if not isinstance(loaded, dict):
+        raise RecipeError(f"recipe {path}: expected a mapping at the top level")
+    return loaded
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None, base: dict | None = None) -> dict:
+    """Read a recipe, merge it over ``base``, apply ``key.path=value`` overrides, validate."""
+    recipe: dict = copy.deepcopy(base) if base else {}
+    if path is not None:
+        recipe.update(read_raw(path))
+    for ov in overrides or []:
+        apply_override(recipe, ov)
+    return validate(recipe)
+
+
+_KEY = re.compile(r"[^.\[\]]+")
+
+
+def apply_override(recipe: dict, override: str) -> None:
+    """``sources[0].fps=3`` or ``train.steps=100``: the value is parsed as YAML."""
+    if "=" not in override:
+        raise RecipeError(f"override {override!r}: expected KEY=VALUE")
+    key, raw = override.split("=", 1)
+    parts = [int(p) if p.isdigit() else p for p in _KEY.findall(key)]
+    if not parts:
+        raise RecipeError(f"override {override!r}: empty key")
+    value = yaml.safe_load(raw)
+    node: Any = recipe
+    for i, p in enumerate(parts[:-1]):
+        nxt = parts[i + 1]
+        if isinstance(p, int):
+            if not isinstance(node, list) or p >= len(node):
+                raise RecipeError(f"override {override!r}: {_where(parts[:i + 1])} does not exist")
+            node = node[p]
+        else:
+            if not isinstance(node, dict):
+                raise RecipeError(f"override {override!r}: {_where(parts[:i])} is not a mapping")
+            node = node.setdefault(p, [] if isinstance(nxt, int) else {})
+    last = parts[-1]
+    if isinstance(last, int):
+        if not isinstance(node, list) or last > len(node):
+            raise RecipeError(f"override {override!r}: {_where(parts)} does not exist")
+        if last == len(node):
+            node.append(value)
+        else:
+            node[last] = value
+    else:
+        if not isinstance(node, dict):
+            raise RecipeError(f"override {override!r}: {_where(parts[:-1])} is not a mapping")
+        node[last] = value
+
+
+def recipe_hash(recipe: dict) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,411 @@
+"""Stage machinery shared by every command (DESIGN §2).
+
+A stage is a function from declared inputs to an output directory:
+
+* ``Stage.plan()`` splits the work into deterministic :class:`Unit` s (same inputs and
+  config ⇒ same unit ids), and reports what could not even be planned;
+* ``Worker.run(unit)`` runs inside a Ray actor (the worker is built once per actor, so a
+  model loads once) and writes the unit's outputs atomically under the output folder;
+* the driver records each finished unit in the ledger (``_ledger/<unit>.json``) and a
+  rerun skips units already done for the same config hash — killing a stage at any
+  moment and rerunning it gives the same result as one uninterrupted run;
+* ``Stage.finalize()`` assembles the stage's tables from all unit results;
+* every unit or item that failed lands in ``errors.parquet`` (unit id, stage, error
+  class, message) and the run exits with :data:`EXIT_PARTIAL` and a one-line summary;
+* ``_manifest.json`` records stage, code version, config hash, inputs, counts, timings.
+
+Each stage owns its output folder (one manifest, one ledger, one errors table).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Iterable
+
+from . import __version__, atomic
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad recipe / arguments (click's own usage code)
+EXIT_PARTIAL = 3  # the stage finished, but some units or items failed
+
+
+class StageError(Exception):
+    """A problem that stops a stage before it does any work (bad output folder, …)."""
+
+
+@dataclass
+class ErrorRow:
+    unit_id: str
+    stage: str
+    error_class: str
+    message: str
+    item: str | None = None  # e.g. the episode_key inside a unit of several episodes
+
+    @classmethod
+    def from_exception(cls, unit_id: str, stage: str, exc: BaseException, item: str | None = None) -> "ErrorRow":
+        return cls(unit_id, stage, type(exc).__name__, str(exc) or repr(exc), item)
+
+
+@dataclass
+class Unit:
+    id: str  # deterministic and filesystem-safe
+    payload: Any
+    weight: int = 1  # items in the unit (episodes), for progress and throughput
+
+
+@dataclass
+class UnitResult:
+    unit_id: str
+    ok: bool
+    items_ok: int = 0
+    items_failed: int = 0
+    records: list[dict] = field(default_factory=list)  # stage-specific rows (catalog rows, …)
+    errors: list[ErrorRow] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)  # paths relative to the output folder
+    seconds: float = 0.0
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["errors"] = [asdict(e) for e in self.errors]
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "UnitResult":
+        d = dict(d)
+        d["errors"] = [ErrorRow(**e) for e in d.get("errors", [])]
+        return cls(**d)
+
+
+@dataclass
+class Plan:
+    units: list[Unit]
+    errors: list[ErrorRow] = field(default_factory=list)
+    inputs: dict = field(default_factory=dict)  # recorded in the manifest
+
+
+class Worker:
+    """Runs units inside one Ray actor. Subclasses load models etc. in ``__init__``."""
+
+    def run(self, unit: Unit) -> UnitResult:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class Stage:
+    """Base class of every stage. Instances travel to Ray actors: keep them config-only."""
+
+    name: ClassVar[str] = "stage"
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+    max_workers: int | None = None
+    # Paths (relative to the output folder) the stage owns; --overwrite clears them.
+    owned_outputs: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, out_dir: str | os.PathLike):
+        self.out_dir = Path(out_dir)
+
+    def config(self) -> dict:
+        """Everything that changes the stage's outputs; hashed into the config hash."""
+        raise NotImplementedError
+
+    def plan(self) -> Plan:
+        raise NotImplementedError
+
+    def make_worker(self) -> Worker:
+        raise NotImplementedError
+
+    def finalize(self, results: list[UnitResult], errors: list[ErrorRow]) -> dict:
+        """Write the stage's assembled tables; return counts for the manifest."""
+        return {}
+
+    def config_hash(self) -> str:
+        blob = json.dumps({"stage": self.name, **self.config()}, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclass
+class RunOptions:
+    overwrite: bool = False
+    strict: bool = False
+    quiet: bool = False
+    verbose: bool = False
+    max_workers: int | None = None
+
+
+@dataclass
+class StageReport:
+    stage: str
+    out_dir: Path
+    units_total: int
+    units_ok: int
+    units_failed: int
+    units_skipped: int  # already done in an earlier run
+    items_ok: int
+    items_failed: int
+    n_errors: int
+    seconds: float
+    stopped_early: bool = False
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_OK if self.n_errors == 0 and not self.stopped_early else EXIT_PARTIAL
+
+    def line(self) -> str:
+        s = (f"{self.stage}: {self.items_ok:,} items ok in {self.units_ok + self.units_skipped:,}/"
+             f"{self.units_total:,} units ({self.units_skipped:,} already done)")
+        if self.n_errors:
+            s += f", {self.n_errors:,} failed: see {self.out_dir / 'errors.parquet'}"
+        if self.stopped_early:
+            s += " (stopped at the first failure: --strict)"
+        return s + f" [{self.seconds:.1f} s]"
+
+
+ERRORS_SCHEMA_FIELDS = ("unit_id", "stage", "error_class", "message", "item")
+
+
+def write_errors(path: Path, errors: Iterable[ErrorRow]) -> None:
+    import pyarrow as pa
+
+    rows = [asdict(e) for e in errors]
+    table = pa.table({k: pa.array([r[k] for r in rows], pa.string()) for k in ERRORS_SCHEMA_FIELDS})
+    atomic.write_parquet(path, table)
+
+
+class _Progress:
+    """A progress bar on a terminal, plain log lines otherwise."""
+
+    def __init__(self, total: int, done: int, desc: str, quiet: bool):
+        self.total, self.done, self.desc, self.quiet = total, done, desc, quiet
+        self.t0 = time.monotonic()
+        self.start_done = done
+        self.last_log = 0.0
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=done, desc=desc, unit="item", dynamic_ncols=True)
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if self.bar is not None:
+            self.bar.update(n)
+            return
+        now = time.monotonic()
+        if self.quiet or (now - self.last_log < 10 and self.done < self.total):
+            return
+        self.last_log = now
+        rate = (self.done - self.start_done) / max(now - self.t0, 1e-9)
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        print(f"[{self.desc}] {self.done}/{self.total} items, {rate:.2f}/s, ETA {eta:.0f} s",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _ledger_dir(out_dir: Path, stage: Stage) -> Path:
+    return out_dir / "_ledger"
+
+
+def _prepare_output(stage: Stage, opts: RunOptions) -> None:
+    """Refuse to mix outputs of different configs; clear owned outputs on --overwrite."""
+    out = stage.out_dir
+    manifest_path = out / "_manifest.json"
+    if opts.overwrite:
+        shutil.rmtree(_ledger_dir(out, stage), ignore_errors=True)
+        for rel in stage.owned_outputs:
+            p = out / rel
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        return
+    if manifest_path.exists():
+        old = json.loads(manifest_path.read_text())
+        if old.get("config_hash") != stage.config_hash():
+            raise StageError(
+                f"{out} holds {stage.name} output of another configuration "
+                f"(config hash {old.get('config_hash')} != {stage.config_hash()}); "
+                "pass --overwrite to replace it, or choose another output folder")
+
+
+def _load_done(stage: Stage) -> dict[str, UnitResult]:
+    done = {}
+    d = _ledger_dir(stage.out_dir, stage)
+    if not d.is_dir():
+        return done
+    want = stage.config_hash()
+    for f in d.glob("*.json"):
+        try:
+            entry = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue  # a torn entry cannot exist (atomic writes) but never trust one
+        if entry.get("config_hash") == want:
+            r = UnitResult.from_json(entry["result"])
+            if r.ok:
+                done[r.unit_id] = r
+    return done
+
+
+def _record(stage: Stage, result: UnitResult) -> None:
+    if not result.ok:
+        return  # failed units are retried on the next run; their errors go to errors.parquet
+    atomic.write_json(_ledger_dir(stage.out_dir, stage) / f"{result.unit_id}.json",
+                      {"config_hash": stage.config_hash(), "result": result.to_json()})
+
+
+def _run_unit_guarded(worker: Worker, unit: Unit, stage_name: str) -> UnitResult:
+    t0 = time.monotonic()
+    try:
+        r = worker.run(unit)
+    except Exception as exc:  # a unit's failure must never stop the others
+        log.debug("unit %s failed:\n%s", unit.id, traceback.format_exc())
+        r = UnitResult(unit.id, ok=False, items_failed=unit.weight,
+                       errors=[ErrorRow.from_exception(unit.id, stage_name, exc)])
+    r.seconds = time.monotonic() - t0
+    return r
+
+
+class _UnitActor:
+    def __init__(self, stage: Stage):
+        self.stage = stage
+        self.worker = stage.make_worker()
+
+    def run(self, unit: Unit) -> UnitResult:
+        return _run_unit_guarded(self.worker, unit, self.stage.name)
+
+
+def _pool_size(stage: Stage, n_pending: int, opts: RunOptions) -> int:
+    from .raycluster import cluster_resources
+
+    res = cluster_resources()
+    n = n_pending
+    if stage.cpus_per_worker > 0:
+        n = min(n, max(1, int(res.get("CPU", 1) // stage.cpus_per_worker)))
+    if stage.gpus_per_worker > 0:
+        n = min(n, max(1, int(res.get("GPU", 0) // stage.gpus_per_worker)))
+    for cap in (stage.max_workers, opts.max_workers):
+        if cap:
+            n = min(n, cap)
+    return max(1, n)
+
+
+def _execute(stage: Stage, pending: list[Unit], opts: RunOptions, progress: _Progress,
+             on_result) -> bool:
+    """Run units on a pool of Ray actors; return True if stopped early (--strict)."""
+    import ray
+
+    actor_cls = ray.remote(_UnitActor).options(num_cpus=stage.cpus_per_worker,
+                                               num_gpus=stage.gpus_per_worker)
+    n_actors = _pool_size(stage, len(pending), opts)
+    actors = [actor_cls.remote(stage) for _ in range(n_actors)]
+    queue = list(reversed(pending))
+    in_flight: dict[Any, tuple[Any, Unit]] = {}
+
+    def submit(actor) -> None:
+        if queue:
+            unit = queue.pop()
+            in_flight[actor.run.remote(unit)] = (actor, unit)
+
+    for a in actors:  # two units per actor keep it busy while the driver records results
+        submit(a)
+        submit(a)
+    stopped = False
+    try:
+        while in_flight:
+            ready, _ = ray.wait(list(in_flight), num_returns=1)
+            ref = ready[0]
+            actor, unit = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayError as exc:  # the actor died (OOM, segfault, …)
+                result = UnitResult(unit.id, ok=False, items_failed=unit.weight,
+                                    errors=[ErrorRow.from_exception(unit.id, stage.name, exc)])
+                ray.kill(actor, no_restart=True)
+                actor = actor_cls.remote(stage)
+            on_result(result)
+            progress.update(unit.weight)
+            if opts.strict and (not result.ok or result.errors):
+                stopped = True
+                break
+            submit(actor)
+    finally:
+        for a in actors:
+            ray.kill(a, no_restart=True)
+    return stopped
+
+
+def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
+    """Plan, run (resuming) and finalize a stage; never raises for per-unit failures."""
+    from .raycluster import init_ray
+
+    opts = opts or RunOptions()
+    t0 = time.monotonic()
+    out = stage.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    _prepare_output(stage, opts)
+    plan = stage.plan()
+    ids = [u.id for u in plan.units]
+    if len(set(ids)) != len(ids):
+        raise StageError(f"{stage.name}: duplicate unit ids in the plan")
+    manifest = {
+        "stage": stage.name, "code_version": __version__, "config_hash": stage.config_hash(),
+        "config": stage.config(), "inputs": plan.inputs, "status": "running",
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    manifest_path = out / "_manifest.json"
+    atomic.write_json(manifest_path, manifest)
+
+    done = _load_done(stage)
+    wanted = set(ids)
+    results = {uid: r for uid, r in done.items() if uid in wanted}
+    pending = [u for u in plan.units if u.id not in results]
+    failed: list[UnitResult] = []
+    errors = list(plan.errors)
+    stopped = bool(opts.strict and errors)
+
+    progress = _Progress(sum(u.weight for u in plan.units),
+                         sum(u.weight for u in plan.units if u.id in results), stage.name, opts.quiet)
+
+    def on_result(r: UnitResult) -> None:
+        _record(stage, r)
+        if r.ok:
+            results[r.unit_id] = r
+        else:
+            failed.append(r)
+
+    if pending and not stopped:
+        init_ray()
+        stopped = _execute(stage, pending, opts, progress, on_result)
+    progress.close()
+
+    ordered = [results[u] for u in ids if u in results]
+    for r in ordered + failed:
+        errors.extend(r.errors)
+    summary = stage.finalize(ordered, errors)
+    write_errors(out / "errors.parquet", errors)
+    report = StageReport(
+        stage=stage.name, out_dir=out, units_total=len(ids),
+        units_ok=len(ordered) - len(set(done) & wanted), units_failed=len(failed),
+        units_skipped=len(set(done) & wanted),
+        items_ok=sum(r.items_ok for r in ordered), items_failed=sum(r.items_failed for r in ordered + failed),
+        n_errors=len(errors), seconds=time.monotonic() - t0, stopped_early=stopped, summary=summary or {})
+    manifest.update(status="done" if report.exit_code == 0 else "partial",
+                    finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    counts={k: getattr(report, k) for k in ("units_total", "units_ok", "units_failed",
+                                                            "units_skipped", "items_ok", "items_failed",
+                                                            "n_errors")},
+                    seconds=round(report.seconds, 3), summary=summary or {})
+    atomic.write_json(manifest_path, manifest)
+    return report

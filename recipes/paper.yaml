@@ -1,0 +1,64 @@
+# The paper's training mixture (WVM, Appendix A, Table 6) and its held-out Expert-VOC
+# pools (Appendix C). Edit the paths; everything else reproduces the paper's settings.
+output: out/paper
+seed: 0
+resolution: [256, 256]          # [width, height] of the frames the VAE sees
+ingest:
+  episodes_per_shard: 64
+  frame_quality: 95
+sources:
+  - name: robocoin               # LeRobot v2.1 (+ annotations/*.jsonl), 30/50 fps
+    format: lerobot
+    path: /data/robocoin
+    fps: 2.0
+    camera: observation.images.cam_high_rgb
+    embodiment: mixed
+    holdout: {rule: shortest_per_instruction}
+  - name: egodex                 # {part}/{task}/{i}.hdf5 + .mp4, 30 fps
+    format: egodex
+    path: /data/egodex
+    fps: 2.0
+    parts: [part1, part2, part3, part4, part5, extra]
+    embodiment: human
+    holdout: {rule: shortest_per_instruction}
+  - name: roboreward             # OXE + RoboArena, 10 fps; train split, reward 5 only, DROID left view
+    format: roboreward
+    path: /data/roboreward
+    fps: 2.0
+    splits: [train]
+    min_reward: 5
+    view: left
+    embodiment: mixed
+    holdout: {rule: uniform, fraction: 0.05}
+  - name: robosuite              # self-collected LeRobot v3.0, 10 fps
+    format: lerobot
+    path: /data/robosuite
+    fps: 2.0
+    camera: observation.images.agentview
+    embodiment: panda
+    action_chunk: 10
+    holdout: {rule: uniform, fraction: 0.05}
+  - name: agilex_single          # 15 fps, 3 fps after resampling, small set: 20% held out
+    format: lerobot
+    path: /data/agilex_single
+    fps: 3.0
+    camera: observation.images.cam_high
+    embodiment: agilex
+    action_chunk: 50
+    holdout: {rule: uniform, fraction: 0.2}
+  - name: agilex_dual
+    format: lerobot
+    path: /data/agilex_dual
+    fps: 3.0
+    camera: observation.images.cam_high
+    embodiment: agilex
+    action_chunk: 50
+    holdout: {rule: uniform, fraction: 0.2}
+  - name: arx
+    format: lerobot
+    path: /data/arx
+    fps: 3.0
+    camera: observation.images.cam_high
+    embodiment: arx
+    action_chunk: 50
+    holdout: {rule: uniform, fraction: 0.2}
