@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+
+from curate.value.augment import choose_pattern, rewound_clip
+from curate.value.windows import (OverlapAverager, clip_indices, score_anchors, train_anchors,
+                                  window_values)
+
+
+def test_clip_indices_clamp_edges():
+    assert clip_indices(5, 20).tolist() == list(range(1, 10))
+    assert clip_indices(0, 20).tolist() == [0, 0, 0, 0, 0, 1, 2, 3, 4]
+    assert clip_indices(19, 20).tolist() == [15, 16, 17, 18, 19, 19, 19, 19, 19]
+    assert clip_indices(1, 2).tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 1]
+
+
+def test_window_values_prefix_before_start_is_zero():
+    prog = np.linspace(0.1, 1.0, 10)
+    v = window_values(prog, 2)
+    assert v[0] == 0 and v[1] == 0 and v[2:].tolist() == pytest.approx(prog[:3].tolist())
+    assert window_values(prog, 9).tolist() == pytest.approx(prog[5:10].tolist())
+
+
+@pytest.mark.parametrize("T", [1, 3, 4, 5, 17])
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_score_anchors_cover_every_frame_and_chain(T, stride):
+    a = score_anchors(T, stride)
+    covered = set()
+    for t in a:
+        covered |= {p for p in range(t - 3, t + 1) if 0 <= p < T}
+        # the prefix frame of each window was covered by an earlier window (or is before 0)
+    assert covered == set(range(T))
+    for prev, t in zip(a, a[1:]):
+        assert t - 4 < 0 or t - 4 <= prev
+    assert a[-1] == T - 1
+    with pytest.raises(ValueError):
+        score_anchors(T, 5)
+
+
+def test_overlap_averager_averages_and_chains():
+    avg = OverlapAverager(6)
+    assert avg.prefix(3) == 0.0
+    avg.add(3, np.array([0.0, 0.1, 0.2, 0.3]))
+    avg.add(4, np.array([0.2, 0.3, 0.4, 0.5]))
+    est = avg.estimate()
+    assert est[:5].tolist() == pytest.approx([0.0, 0.15, 0.25, 0.35, 0.5])
+    assert avg.prefix(4) == pytest.approx(0.0)  # frame 0
+    assert avg.prefix(5) == pytest.approx(0.15)  # frame 1
+    assert np.isnan(est[5])
+
+
+def test_short_episode_gets_values():
+    avg = OverlapAverager(2)
+    for t in score_anchors(2):
+        avg.add(t, np.array([0.9, 0.9, 0.1, 0.7]))
+    assert avg.estimate().tolist() == pytest.approx([0.1, 0.7])
+
+
+def test_rewind_patterns():
+    T = 12
+    prog = np.arange(T) / (T - 1)
+    idx, v = rewound_clip(6, T, prog, "rising")
+    assert idx.tolist() == list(range(2, 11)) and v.tolist() == pytest.approx(prog[2:7].tolist())
+    idx, v = rewound_clip(6, T, prog, "descending")
+    assert idx.tolist() == list(range(10, 1, -1))
+    assert v.tolist() == pytest.approx(prog[[10, 9, 8, 7, 6]].tolist())
+    assert np.all(np.diff(v) < 0)
+    idx, v = rewound_clip(6, T, prog, "plateau")
+    assert set(idx.tolist()) == {6} and np.ptp(v) == 0 and v[0] == pytest.approx(prog[6])
+
+
+def test_pattern_ratios():
+    rng = np.random.default_rng(0)
+    pats = [choose_pattern(rng, 0.5, 0.1) for _ in range(20000)]
+    frac = {p: pats.count(p) / len(pats) for p in set(pats)}
+    assert frac["rising"] == pytest.approx(0.5, abs=0.02)
+    assert frac["descending"] == pytest.approx(0.45, abs=0.02)
+    assert frac["plateau"] == pytest.approx(0.05, abs=0.01)
+    assert all(choose_pattern(rng, 0.0, 0.1) == "rising" for _ in range(100))
