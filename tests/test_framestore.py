@@ -1,0 +1,24 @@
+import numpy as np
+import pyarrow.parquet as pq
+
+from curate.framestore import iter_samples, read_episode
+from tests.helpers import make_ingested
+
+
+def test_frame_store_round_trip_and_determinism(tmp_path):
+    rng = np.random.default_rng(0)
+    eps = [{"frames": (rng.random((5 + i, 32, 48, 3)) * 40 + 100).astype(np.uint8), "task": f"task {i % 2}"}
+           for i in range(3)]
+    a = make_ingested(tmp_path / "a", eps, per_shard=2)
+    b = make_ingested(tmp_path / "b", eps, per_shard=2)
+    shards = sorted(p.name for p in (a / "frames").iterdir())
+    assert shards == ["synth-00000.tar", "synth-00001.tar"]
+    for s in shards:  # byte-identical reruns
+        assert (a / "frames" / s).read_bytes() == (b / "frames" / s).read_bytes()
+    keys = [smp["__key__"] for smp in iter_samples(a / "frames" / shards[0])]
+    assert keys == ["synth_000000", "synth_000001"]
+    meta, frames = read_episode(a / "frames", shards[1], "synth_000002")
+    assert frames.shape == (7, 32, 48, 3) and meta["n_frames"] == 7
+    assert np.abs(frames.astype(int) - eps[2]["frames"]).mean() < 3  # JPEG q95
+    cat = pq.read_table(a / "episodes.parquet").to_pylist()
+    assert [r["frames_shard"] for r in cat] == ["synth-00000.tar", "synth-00000.tar", "synth-00001.tar"]
