@@ -6,9 +6,13 @@ from tests.helpers import make_ingested
 
 
 def test_frame_store_round_trip_and_determinism(tmp_path):
-    rng = np.random.default_rng(0)
-    eps = [{"frames": (rng.random((5 + i, 32, 48, 3)) * 40 + 100).astype(np.uint8), "task": f"task {i % 2}"}
-           for i in range(3)]
+    yy, xx = np.mgrid[0:32, 0:48]
+
+    def frames(n, i):  # smooth, frame-dependent images (JPEG-friendly like real video)
+        return np.stack([np.stack([(xx * 4 + t * 9) % 256, (yy * 6 + 40 * i) % 256, np.full_like(xx, 128)], -1)
+                         for t in range(n)]).astype(np.uint8)
+
+    eps = [{"frames": frames(5 + i, i), "task": f"task {i % 2}"} for i in range(3)]
     a = make_ingested(tmp_path / "a", eps, per_shard=2)
     b = make_ingested(tmp_path / "b", eps, per_shard=2)
     shards = sorted(p.name for p in (a / "frames").iterdir())
