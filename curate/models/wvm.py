@@ -1,0 +1,362 @@
+"""World Value Model: a Wan2.2 video stream + a narrow value DiT coupled by MoT attention.
+
+Public API (what training and scoring call)
+-------------------------------------------
+``WVMConfig``                       dataclass; presets in ``curate.models.configs``.
+``WVM(cfg)``                        ``.video`` = ``WanDiT`` (official Wan key names),
+                                    ``.value`` = ``ValueDiT``.
+``WVM.training_loss(batch, generator=None, lam=None, prefix_p=None) -> dict``
+    batch: ``cur`` [B,C,1,h,w] clean current latent, ``fut`` [B,C,1,h,w] clean future latent,
+    ``values`` [B,H+1] (prefix + chunk, in [0,1]), ``text`` [B,L,text_dim] zero padded,
+    ``text_lens`` [B]. Returns ``loss``, ``value_loss``, ``video_loss`` (scalars; video_loss
+    is 0 when lam == 0, in which case the future tokens are not even computed).
+``WVM.predict_values(cur, text, text_lens, prefix, steps=1, samples=1, generator=None,
+    clamp=False) -> Tensor[B, samples, H]``   (no grad; flow: Euler from noise; hlgauss:
+    expectation decoding, ``steps``/noise unused; ``clamp`` clips to [0,1], off by default).
+``WVM.build_cache(cur, text, text_lens) -> VideoCache`` and
+``WVM.value_forward(cache, value_in, t_value) -> [B, H+1, out]``  (cached value passes).
+``WVM.forward(cur, text, text_lens, value_in, t_value, fut=None, t_fut=None) -> dict``
+    (``value`` [B,H+1,out], ``video`` Wan prediction for ``fut`` [B,C,1,h,w] or None).
+``WVM.freeze_video(flag=True)``     ablation: video stream frozen.
+
+Conventions
+-----------
+Flow (paper): y_tau = tau*y + (1-tau)*eps, tau in (0,1), tau = 1 clean, target velocity y-eps.
+Wan units: timestep t = sigma*1000 with sigma = 1 - tau; Wan predicts ``eps - x0``, so the
+video loss compares ``-wan_pred`` with ``y - eps`` (keeps the pretrained head's sign).
+tau sampling: ``cfg.tau_sampling`` 'uniform' (default, U(0,1)) or 'logit_normal', drawn
+independently for the value chunk (tau_v) and the future latents (tau_f) per sample.
+Tokens: current video (RoPE frame 0, t = 0), future video (RoPE frame 1, t = sigma_f*1000),
+value tokens [prefix, v_1..v_H] (no RoPE; a learned per-position embedding; the prefix is
+clean, t = 0; chunk tokens t = sigma_v*1000; the hlgauss head feeds the chunk tokens a
+constant 0 at t = 1000, i.e. a "pure noise" placeholder).
+Attention (every layer): current video -> current video; future video -> current+future;
+value -> current video + value. Video never reads value tokens. ``attn_impl='split'``
+(default) runs these as three SDPA calls (exactly the masked joint attention, and it keeps
+the video stream bit-identical with/without value tokens and makes caching free);
+``attn_impl='joint'`` runs one SDPA over the concatenation with the boolean mask.
+Value-stream init (Wan style): xavier-uniform linears, zero biases, N(0,.02) text/time MLPs
+and value/position embeddings, modulation tables randn/sqrt(D), zero output head.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, asdict, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+from .wan_dit import DiTConfig, WanDiT, WanBlock, Head, _time, pad_text, sinusoidal_embedding, unheads
+from .heads import hlgauss_loss, hlgauss_decode, sample_tau
+
+
+@dataclass
+class WVMConfig:
+    video: DiTConfig = field(default_factory=DiTConfig)
+    value_dim: int = 512
+    value_ffn_dim: int = 14336
+    value_heads: int = 8          # value-stream text cross-attention heads
+    value_freq_dim: int = 256
+    h: int = 4                    # value chunk length
+    head: str = "flow"            # 'flow' | 'hlgauss'
+    n_bins: int = 51
+    lam: float = 1.0              # video loss weight (0 disables the video loss)
+    prefix_p: float = 0.5         # prefix randomization probability
+    tau_sampling: str = "uniform"
+    attn_impl: str = "split"      # 'split' | 'joint'
+    grad_checkpointing: bool = False
+    bf16: bool = False            # bf16 autocast (GPU)
+    freeze_video: bool = False
+    video_init: str = "wan"       # 'wan' (load official weights) | 'scratch' (random init)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["video"] = self.video.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WVMConfig":
+        d = dict(d)
+        v = dict(d.pop("video"))
+        v["patch_size"] = tuple(v["patch_size"])
+        return cls(video=DiTConfig(**v), **d)
+
+
+@dataclass
+class VideoCache:
+    """Per-layer current-video keys/values (after norm + RoPE) [B, heads, Lc, d] and the value
+    stream's per-layer text cross-attention keys/values [B, heads_v, text_len, d_v]."""
+    k: list
+    v: list
+    ctx_k: list
+    ctx_v: list
+
+    def repeat(self, n: int) -> "VideoCache":
+        if n == 1:
+            return self
+        r = lambda xs: [x.repeat_interleave(n, dim=0) for x in xs]
+        return VideoCache(r(self.k), r(self.v), r(self.ctx_k), r(self.ctx_v))
+
+
+class ValueDiT(nn.Module):
+    """The value stream: same depth as the video DiT, width ``value_dim``; self-attention
+    q/k/v project into the video head space (num_heads x head_dim of the video stream)."""
+
+    def __init__(self, cfg: WVMConfig):
+        super().__init__()
+        vc, D = cfg.video, cfg.value_dim
+        self.value_embedding = nn.Linear(1, D)
+        self.pos_embedding = nn.Parameter(torch.zeros(1, cfg.h + 1, D))
+        self.text_embedding = nn.Sequential(nn.Linear(vc.text_dim, D), nn.GELU(approximate="tanh"), nn.Linear(D, D))
+        self.time_embedding, self.time_projection = _time(cfg.value_freq_dim, D)
+        self.blocks = nn.ModuleList([
+            WanBlock(D, cfg.value_ffn_dim, cfg.value_heads, vc.eps, attn_heads=vc.num_heads, attn_dim=vc.dim)
+            for _ in range(vc.num_layers)])
+        self.head = Head(D, 1 if cfg.head == "flow" else cfg.n_bins, vc.eps)
+        self.freq_dim, self.dim, self.text_len = cfg.value_freq_dim, D, vc.text_len
+        self.init_weights()
+
+    def init_weights(self):
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        for m in list(self.text_embedding.modules()) + list(self.time_embedding.modules()):
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=0.02)
+        nn.init.normal_(self.value_embedding.weight, std=0.02)
+        nn.init.normal_(self.pos_embedding, std=0.02)
+        nn.init.zeros_(self.head.head.weight)
+        nn.init.zeros_(self.head.head.bias)
+
+    def embed_tokens(self, value_in: torch.Tensor) -> torch.Tensor:
+        """[B, H+1] scalars -> [B, H+1, D] fp32."""
+        w = self.value_embedding.weight
+        return (self.value_embedding(value_in[..., None].to(w.dtype)) + self.pos_embedding.to(w.dtype)).float()
+
+    def embed_time(self, t: torch.Tensor):
+        B, L = t.shape
+        with torch.autocast(t.device.type, enabled=False):
+            s = sinusoidal_embedding(self.freq_dim, t.flatten()).to(self.time_embedding[0].weight.dtype)
+            e = self.time_embedding(s).float().unflatten(0, (B, L))
+            e0 = self.time_projection(e.to(s.dtype)).float().unflatten(2, (6, self.dim))
+        return e, e0
+
+    def embed_text(self, context: torch.Tensor) -> torch.Tensor:
+        return self.text_embedding(pad_text(context, self.text_len).to(self.text_embedding[0].weight.dtype))
+
+
+def mot_mask(lc: int, lf: int, lv: int, device=None) -> torch.Tensor:
+    """Boolean [L, L] (True = may attend) for the joint sequence [cur, fut, value]."""
+    L = lc + lf + lv
+    m = torch.zeros(L, L, dtype=torch.bool, device=device)
+    m[:lc, :lc] = True                      # current -> current
+    m[lc:lc + lf, :lc + lf] = True          # future -> current + future
+    m[lc + lf:, :lc] = True                 # value -> current
+    m[lc + lf:, lc + lf:] = True            # value -> value
+    return m
+
+
+class WVM(nn.Module):
+    def __init__(self, cfg: WVMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.video = WanDiT(cfg.video)
+        self.value = ValueDiT(cfg)
+        if cfg.freeze_video:
+            self.freeze_video(True)
+
+    def freeze_video(self, flag: bool = True):
+        self.cfg = replace(self.cfg, freeze_video=flag)
+        for p in self.video.parameters():
+            p.requires_grad_(not flag)
+
+    def _autocast(self, device):
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    # ------------------------------------------------------------------ token preparation
+    def _prep_video(self, lat: torch.Tensor, frame: int, t: torch.Tensor | None):
+        """lat [B,C,1,h,w] -> (tokens, e, e0, cos, sin, grid); t [B] Wan units (None = clean)."""
+        vd = self.video
+        tok = vd.embed_latents(lat)
+        B, L = tok.shape[:2]
+        pt, ph, pw = vd.cfg.patch_size
+        grid = (lat.shape[2] // pt, lat.shape[3] // ph, lat.shape[4] // pw)
+        tt = torch.zeros(B, L, device=lat.device) if t is None else t.float()[:, None].expand(B, L)
+        e, e0 = vd.embed_time(tt)
+        cos, sin = vd.rope([frame + i for i in range(grid[0])], grid[1], grid[2], lat.device)
+        return tok, e, e0, cos, sin, grid
+
+    @staticmethod
+    def _mask_text(text, text_lens):
+        if text_lens is None:
+            return text
+        keep = torch.arange(text.shape[1], device=text.device)[None] < text_lens.to(text.device)[:, None]
+        return text * keep[..., None].to(text.dtype)
+
+    # ------------------------------------------------------------------ one coupled layer
+    def _layer(self, i, xc, e0c, rc, ctx_c, xf, e0f, rf, xv, e0v, ctx_v):
+        vb, wb = self.video.blocks[i], self.value.blocks[i]
+        mc = vb.mod(e0c)
+        qc, kc, vc = vb.self_qkv(xc, mc, *rc)
+        mf = mv = None
+        if xf is not None:
+            mf = vb.mod(e0f)
+            qf, kf, vf = vb.self_qkv(xf, mf, *rf)
+        if xv is not None:
+            mv = wb.mod(e0v)
+            qv, kv, vv = wb.self_qkv(xv, mv)          # value tokens: no RoPE
+        sdpa = F.scaled_dot_product_attention
+        if self.cfg.attn_impl == "joint":
+            qs, ks, vs, lens = [qc], [kc], [vc], [qc.shape[2]]
+            for extra in ((qf, kf, vf) if xf is not None else None, (qv, kv, vv) if xv is not None else None):
+                if extra is not None:
+                    qs.append(extra[0]); ks.append(extra[1]); vs.append(extra[2]); lens.append(extra[0].shape[2])
+            lc = lens[0]
+            lf = qf.shape[2] if xf is not None else 0
+            lv = qv.shape[2] if xv is not None else 0
+            mask = mot_mask(lc, lf, lv, xc.device)
+            o = sdpa(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=mask)
+            oc, of, ov = o[:, :, :lc], o[:, :, lc:lc + lf], o[:, :, lc + lf:]
+        else:
+            oc = sdpa(qc, kc, vc)
+            of = sdpa(qf, torch.cat([kc, kf], 2), torch.cat([vc, vf], 2)) if xf is not None else None
+            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2)) if xv is not None else None
+        ckv = vb.cross_kv(ctx_c)
+        xc = vb.finish(xc, unheads(oc), mc, ckv)
+        if xf is not None:
+            xf = vb.finish(xf, unheads(of), mf, ckv)
+        if xv is not None:
+            xv = wb.finish(xv, unheads(ov), mv, wb.cross_kv(ctx_v))
+        return xc, xf, xv, kc, vc
+
+    # ------------------------------------------------------------------ forward passes
+    def forward(self, cur, text, text_lens, value_in=None, t_value=None, fut=None, t_fut=None):
+        """cur/fut [B,C,1,h,w]; text [B,L,text_dim]; value_in [B,H+1]; t_value [B,H+1] and t_fut
+        [B] in Wan units (sigma*1000). Returns dict(value=[B,H+1,out] | None,
+        video=[B,C,1,h,w] Wan prediction for fut | None, cur_tokens=[B,Lc,D])."""
+        text = self._mask_text(text, text_lens)
+        with self._autocast(cur.device):
+            xc, ec, e0c, cc, sc, grid = self._prep_video(cur, 0, None)
+            ctx_c = self.video.embed_text(text)
+            xf = e0f = rf = ef = None
+            if fut is not None:
+                xf, ef, e0f, cf, sf, gridf = self._prep_video(fut, 1, t_fut)
+                rf = (cf, sf)
+            xv = e0v = ev = ctx_v = None
+            if value_in is not None:
+                xv = self.value.embed_tokens(value_in)
+                ev, e0v = self.value.embed_time(t_value.float())
+                ctx_v = self.value.embed_text(text)
+            for i in range(len(self.video.blocks)):
+                args = (xc, e0c, (cc, sc), ctx_c, xf, e0f, rf, xv, e0v, ctx_v)
+                if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
+                    xc, xf, xv, _, _ = checkpoint(self._layer, i, *args, use_reentrant=False)
+                else:
+                    xc, xf, xv, _, _ = self._layer(i, *args)
+            out = {"cur_tokens": xc, "value": None, "video": None}
+            if xv is not None:
+                out["value"] = self.value.head(xv, ev).float()
+            if xf is not None:
+                out["video"] = self.video.unpatchify(self.video.head(xf, ef).float(), gridf)
+        return out
+
+    def build_cache(self, cur, text, text_lens=None) -> VideoCache:
+        """Run the video stream on the current latent only (t = 0) and keep what the value
+        stream reads: per-layer k/v of the current tokens and the value text k/v."""
+        text = self._mask_text(text, text_lens)
+        ks, vs, cks, cvs = [], [], [], []
+        with self._autocast(cur.device):
+            xc, _, e0c, cc, sc, _ = self._prep_video(cur, 0, None)
+            ctx_c = self.video.embed_text(text)
+            ctx_v = self.value.embed_text(text)
+            for i in range(len(self.video.blocks)):
+                xc, _, _, kc, vc = self._layer(i, xc, e0c, (cc, sc), ctx_c, None, None, None, None, None, None)
+                ks.append(kc); vs.append(vc)
+                ck, cv = self.value.blocks[i].cross_kv(ctx_v)
+                cks.append(ck); cvs.append(cv)
+        return VideoCache(ks, vs, cks, cvs)
+
+    def value_forward(self, cache: VideoCache, value_in, t_value):
+        """value_in [B,H+1], t_value [B,H+1] (Wan units) -> [B, H+1, out] using the cache."""
+        sdpa = F.scaled_dot_product_attention
+        with self._autocast(value_in.device):
+            xv = self.value.embed_tokens(value_in)
+            ev, e0v = self.value.embed_time(t_value.float())
+            for i, wb in enumerate(self.value.blocks):
+                mv = wb.mod(e0v)
+                q, k, v = wb.self_qkv(xv, mv)
+                o = sdpa(q, torch.cat([cache.k[i], k], 2), torch.cat([cache.v[i], v], 2))
+                xv = wb.finish(xv, unheads(o), mv, (cache.ctx_k[i], cache.ctx_v[i]))
+            return self.value.head(xv, ev).float()
+
+    # ------------------------------------------------------------------ training
+    def training_loss(self, batch: dict, generator=None, lam: float | None = None,
+                      prefix_p: float | None = None) -> dict:
+        cfg = self.cfg
+        lam = cfg.lam if lam is None else lam
+        p = cfg.prefix_p if prefix_p is None else prefix_p
+        cur, fut, values = batch["cur"], batch["fut"], batch["values"].float()
+        dev, B, H = cur.device, cur.shape[0], cfg.h
+        assert values.shape == (B, H + 1), values.shape
+        prefix, chunk = values[:, 0], values[:, 1:]
+        if p > 0:
+            swap = torch.rand(B, device=dev, generator=generator) < p
+            prefix = torch.where(swap, torch.rand(B, device=dev, generator=generator), prefix)
+        zeros = torch.zeros(B, 1, device=dev)
+        if cfg.head == "flow":
+            tau_v = sample_tau(B, cfg.tau_sampling, dev, generator)[:, None]
+            eps_v = torch.randn(B, H, device=dev, generator=generator)
+            y_tau = tau_v * chunk + (1 - tau_v) * eps_v
+            value_in = torch.cat([prefix[:, None], y_tau], 1)
+            t_value = torch.cat([zeros, ((1 - tau_v) * 1000).expand(B, H)], 1)
+        else:
+            value_in = torch.cat([prefix[:, None], torch.zeros(B, H, device=dev)], 1)
+            t_value = torch.cat([zeros, torch.full((B, H), 1000.0, device=dev)], 1)
+        fut_in = t_fut = None
+        if lam > 0:
+            tau_f = sample_tau(B, cfg.tau_sampling, dev, generator)
+            eps_f = torch.randn(fut.shape, device=dev, generator=generator, dtype=torch.float32)
+            tf = tau_f.view(B, 1, 1, 1, 1)
+            fut_in = tf * fut.float() + (1 - tf) * eps_f
+            t_fut = (1 - tau_f) * 1000
+        out = self(cur, batch["text"], batch.get("text_lens"), value_in, t_value, fut_in, t_fut)
+        pred = out["value"][:, 1:]                       # loss on the H chunk tokens only
+        if cfg.head == "flow":
+            value_loss = F.mse_loss(pred[..., 0], chunk - eps_v)
+        else:
+            value_loss = hlgauss_loss(pred, chunk)
+        if lam > 0:
+            video_loss = F.mse_loss(-out["video"], fut.float() - eps_f)
+        else:
+            video_loss = torch.zeros((), device=dev)
+        return {"loss": value_loss + lam * video_loss, "value_loss": value_loss, "video_loss": video_loss}
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_values(self, cur, text, text_lens, prefix, steps: int = 1, samples: int = 1,
+                       generator=None, clamp: bool = False, cache: VideoCache | None = None):
+        """-> [B, samples, H] value chunk predictions for the current latent ``cur``."""
+        B, H, dev = cur.shape[0], self.cfg.h, cur.device
+        cache = (cache or self.build_cache(cur, text, text_lens)).repeat(samples)
+        pre = prefix.float().to(dev).repeat_interleave(samples)[:, None]
+        zeros = torch.zeros(B * samples, 1, device=dev)
+        if self.cfg.head == "flow":
+            y = torch.randn(B * samples, H, device=dev, generator=generator)
+            dt = 1.0 / steps
+            for s in range(steps):
+                sigma = 1.0 - s * dt
+                t_value = torch.cat([zeros, torch.full((B * samples, H), sigma * 1000.0, device=dev)], 1)
+                vel = self.value_forward(cache, torch.cat([pre, y], 1), t_value)[:, 1:, 0]
+                y = y + dt * vel
+        else:
+            t_value = torch.cat([zeros, torch.full((B * samples, H), 1000.0, device=dev)], 1)
+            logits = self.value_forward(cache, torch.cat([pre, torch.zeros(B * samples, H, device=dev)], 1), t_value)
+            y = hlgauss_decode(logits[:, 1:])
+        y = y.view(B, samples, H)
+        return y.clamp(0, 1) if clamp else y
+
+    def num_params(self) -> dict:
+        return {"video": sum(p.numel() for p in self.video.parameters()),
+                "value": sum(p.numel() for p in self.value.parameters())}
