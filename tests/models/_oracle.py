@@ -22,3 +22,47 @@ def wan_dit_to_diffusers(sd: dict) -> dict:
         n = n.replace("head.head.", "proj_out.")
         out[n] = v
     return out
+
+
+def _res(prefix_new):
+    return {"residual.0.gamma": f"{prefix_new}norm1.gamma", "residual.2.weight": f"{prefix_new}conv1.weight",
+            "residual.2.bias": f"{prefix_new}conv1.bias", "residual.3.gamma": f"{prefix_new}norm2.gamma",
+            "residual.6.weight": f"{prefix_new}conv2.weight", "residual.6.bias": f"{prefix_new}conv2.bias",
+            "shortcut.weight": f"{prefix_new}conv_shortcut.weight", "shortcut.bias": f"{prefix_new}conv_shortcut.bias"}
+
+
+def wan_vae_to_diffusers(sd: dict, num_res_blocks: int = 2) -> dict:
+    out = {}
+    for k, v in sd.items():
+        n = None
+        if k.startswith("conv1."):
+            n = "quant_conv." + k[6:]
+        elif k.startswith("conv2."):
+            n = "post_quant_conv." + k[6:]
+        else:
+            side, rest = k.split(".", 1)
+            blocks = "down_blocks" if side == "encoder" else "up_blocks"
+            inner = "downsamples" if side == "encoder" else "upsamples"
+            n_res = num_res_blocks if side == "encoder" else num_res_blocks + 1
+            sampler = "downsampler" if side == "encoder" else "upsampler"
+            if rest.startswith("conv1."):
+                n = f"{side}.conv_in." + rest[6:]
+            elif rest.startswith("head.0."):
+                n = f"{side}.norm_out." + rest[7:]
+            elif rest.startswith("head.2."):
+                n = f"{side}.conv_out." + rest[7:]
+            elif rest.startswith("middle."):
+                _, j, tail = rest.split(".", 2)
+                if j == "1":
+                    n = f"{side}.mid_block.attentions.0.{tail}"
+                else:
+                    n = _res(f"{side}.mid_block.resnets.{int(j) // 2}.")[tail]
+            elif rest.startswith(inner + "."):
+                _, i, _, j, tail = rest.split(".", 4)
+                if int(j) < n_res:
+                    n = _res(f"{side}.{blocks}.{i}.resnets.{j}.")[tail]
+                else:
+                    n = f"{side}.{blocks}.{i}.{sampler}.{tail}"
+        assert n is not None, k
+        out[n] = v
+    return out
