@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import glob
 import os
-from types import MappingProxyType
 from typing import Iterator
 
 from curate.lerobot import meta
@@ -64,7 +63,7 @@ class LeRobotV21Reader(LeRobotReaderBase):
         for e in ann_errors:
             yield ListingError(unit_id=f"{self.cfg.name}:annotations", error_class=type(e).__name__,
                                message=str(e))
-        ann_labels = MappingProxyType({k: MappingProxyType(v) for k, v in ann.items()}) if ann else None
+        ann_labels = ann or None  # one shared dict (plain, JSON-serialisable); do not mutate
         chunks_size = int(info.get("chunks_size") or 1000)
         for n, row in meta.read_episodes_v21(self.root):
             if isinstance(row, Exception):
