@@ -323,8 +323,13 @@ def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_
             if not origin_set:
                 origin, origin_set = t, True
             i = index_of(t)
-            if limit is not None and i >= limit:
-                break
+            if limit is not None:
+                # decode order: stop once the *dts* leaves the range (pts >= dts, so every later
+                # packet is outside too); packets shown after the range may still be references.
+                if index_of(pkt.dts * tbf if pkt.dts is not None else t) >= limit:
+                    break
+                if i >= limit:
+                    i = -1  # not part of the episode (but fed as a reference in sequential mode)
             if i >= 0:
                 state["max_idx"] = max(state["max_idx"], i)
             if done(state["j"]) or (sparse and done(j_in)):

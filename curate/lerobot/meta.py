@@ -94,7 +94,7 @@ def choose_camera(info: dict, camera: str | None) -> str:
     """``camera`` if it is a video feature (also accepts the short name after
     ``observation.images.``), else the first video feature."""
     keys = video_keys(info)
-    if not keys:
+    if not keys and camera is None:
         raise BadMetadata(f"{info.get('_path', 'info.json')}: no video feature (dtype 'video') in features")
     if camera is None:
         return keys[0]
