@@ -1,0 +1,522 @@
+"""LeRobot codebase v3.0 dataset writer (own implementation, mirrors the layout lerobot 0.4.4 writes).
+
+Layout written under ``root``::
+
+    meta/info.json  meta/stats.json  meta/tasks.parquet
+    meta/episodes/chunk-XXX/file-XXX.parquet
+    data/chunk-XXX/file-XXX.parquet                       (many episodes per file, one row group each)
+    videos/{video_key}/chunk-XXX/file-XXX.mp4             (many episodes per file)
+
+Everything is written into a temp directory next to ``root`` and renamed into place by
+:meth:`LeRobotV3Writer.finalize`; :meth:`abort` (or an exception inside ``with``) removes it.
+
+Two ways to add an episode's video:
+
+* ``videos={key: frames_uint8[N,H,W,3]}`` -> encoded (AV1 ``libsvtav1`` by default, yuv420p,
+  a keyframe every ``gop`` frames); the episode is appended to the current video file of that
+  key, its ``from_timestamp`` being the previous episode's ``to_timestamp``; the file rolls
+  over once it has reached ``video_files_size_in_mb``.
+* ``videos={key: VideoRef(path, from_timestamp, to_timestamp)}`` -> no re-encode: the source
+  file is hard-linked (copy as fallback) once into its own ``file-XXX.mp4`` and the episode's
+  from/to timestamps point into it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import _video
+
+CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+STAT_KEYS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+_ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "int32": pa.int32(),
+          "bool": pa.bool_(), "int8": pa.int8(), "int16": pa.int16(), "uint8": pa.uint8()}
+MAX_IMAGE_STAT_FRAMES = 100  # per-episode frames sampled for image stats (lerobot samples too)
+
+
+@dataclass(frozen=True)
+class VideoRef:
+    """An existing video file segment [from_timestamp, to_timestamp) (seconds) to reference."""
+    path: str | os.PathLike
+    from_timestamp: float
+    to_timestamp: float
+
+
+def _chunk_file(i: int, chunks_size: int) -> tuple[int, int]:
+    return i // chunks_size, i % chunks_size
+
+
+def _hf_feature(ft: Mapping[str, Any]) -> dict:
+    shape = list(ft["shape"])
+    if shape == [1]:
+        return {"dtype": ft["dtype"], "_type": "Value"}
+    if len(shape) == 1:
+        return {"feature": {"dtype": ft["dtype"], "_type": "Value"}, "length": shape[0], "_type": "List"}
+    raise ValueError(f"only scalar or 1-D features are supported, got shape {shape}")
+
+
+def _arrow_type(ft: Mapping[str, Any]) -> pa.DataType:
+    base = _ARROW[ft["dtype"]]
+    shape = list(ft["shape"])
+    return base if shape == [1] else pa.list_(base, shape[0])
+
+
+def feature_stats(x: np.ndarray, keep_int: bool = False) -> dict:
+    """Stats over axis 0 of x [N, ...] -> min/max/mean/std/count/q01..q99 (numpy arrays)."""
+    x = np.asarray(x)
+    xf = x.astype(np.float64)
+    out = {
+        "min": x.min(axis=0) if keep_int else xf.min(axis=0),
+        "max": x.max(axis=0) if keep_int else xf.max(axis=0),
+        "mean": xf.mean(axis=0),
+        "std": xf.std(axis=0),
+        "count": np.array([x.shape[0]], dtype=np.int64),
+    }
+    qs = np.quantile(xf, QUANTILES, axis=0)
+    for q, v in zip(("q01", "q10", "q50", "q90", "q99"), qs):
+        out[q] = v
+    return out
+
+
+def image_stats(frames: np.ndarray) -> dict:
+    """Per-channel stats of uint8 frames [N,H,W,3] on a 0-1 scale, each shaped (3,1,1)."""
+    n = frames.shape[0]
+    if n > MAX_IMAGE_STAT_FRAMES:
+        idx = np.linspace(0, n - 1, MAX_IMAGE_STAT_FRAMES).round().astype(int)
+        frames = frames[idx]
+    # downsample big frames for speed; stats are per channel
+    step = max(1, int(np.ceil(max(frames.shape[1], frames.shape[2]) / 128)))
+    px = frames[:, ::step, ::step, :].reshape(-1, 3).astype(np.float64) / 255.0
+    s = {"min": px.min(0), "max": px.max(0), "mean": px.mean(0), "std": px.std(0)}
+    qs = np.quantile(px, QUANTILES, axis=0)
+    for q, v in zip(("q01", "q10", "q50", "q90", "q99"), qs):
+        s[q] = v
+    out = {k: v.reshape(3, 1, 1) for k, v in s.items()}
+    out["count"] = np.array([frames.shape[0]], dtype=np.int64)
+    return out
+
+
+def aggregate_stats(stats_list: list[dict]) -> dict:
+    """Combine per-episode stats: count-weighted mean, pooled variance, min/max,
+    count-weighted average of the quantiles (as lerobot aggregates them)."""
+    keys = sorted({k for s in stats_list for k in s}, key=lambda k: list(stats_list[0]).index(k)
+                  if k in stats_list[0] else 10**6)
+    out = {}
+    for k in keys:
+        ss = [s[k] for s in stats_list if k in s]
+        cnt = np.array([float(np.asarray(s["count"]).reshape(-1)[0]) for s in ss])
+        w = cnt / cnt.sum()
+        means = np.stack([np.asarray(s["mean"], np.float64) for s in ss])
+        var = np.stack([np.asarray(s["std"], np.float64) ** 2 for s in ss])
+        bshape = (-1,) + (1,) * (means.ndim - 1)
+        wb = w.reshape(bshape)
+        mean = (means * wb).sum(0)
+        tot_var = ((var + (means - mean) ** 2) * wb).sum(0)
+        agg = {"min": np.min(np.stack([np.asarray(s["min"]) for s in ss]), axis=0),
+               "max": np.max(np.stack([np.asarray(s["max"]) for s in ss]), axis=0),
+               "mean": mean, "std": np.sqrt(np.maximum(tot_var, 0.0)),
+               "count": np.array([int(cnt.sum())], dtype=np.int64)}
+        for q in ("q01", "q10", "q50", "q90", "q99"):
+            if all(q in s for s in ss):
+                agg[q] = (np.stack([np.asarray(s[q], np.float64) for s in ss]) * wb).sum(0)
+        out[k] = agg
+    return out
+
+
+def _jsonable(stats: dict) -> dict:
+    return {k: {sk: np.asarray(sv).tolist() for sk, sv in v.items()} for k, v in stats.items()}
+
+
+def _link_or_copy(src: Path, dst: Path) -> str:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+        return "linked"
+    except OSError:
+        shutil.copyfile(src, dst)
+        return "copied"
+
+
+class LeRobotV3Writer:
+    """Write a LeRobot v3.0 dataset episode by episode; see the module docstring."""
+
+    def __init__(self, root: str | os.PathLike, fps: int, features: Mapping[str, Mapping[str, Any]],
+                 video_keys: Mapping[str, tuple[int, int]] | None = None, robot_type: str | None = None,
+                 codec: str = "libsvtav1", gop: int = 2, crf: int = 30, pix_fmt: str = "yuv420p",
+                 chunks_size: int = 1000, data_files_size_in_mb: float = 100,
+                 video_files_size_in_mb: float = 200, overwrite: bool = False):
+        self.root = Path(root)
+        if self.root.exists() and not overwrite:
+            raise FileExistsError(f"{self.root} exists (pass overwrite=True to replace it)")
+        self.overwrite = overwrite
+        self.fps = int(fps)
+        self.robot_type = robot_type
+        self.codec, self.gop, self.crf, self.pix_fmt = codec, int(gop), int(crf), pix_fmt
+        self.chunks_size = int(chunks_size)
+        self.data_files_size_in_mb = data_files_size_in_mb
+        self.video_files_size_in_mb = video_files_size_in_mb
+        for k in features:
+            if "/" in k:
+                raise ValueError(f"feature names must not contain '/': {k!r}")
+            if k in DEFAULT_FEATURES:
+                raise ValueError(f"{k!r} is added by the writer; do not pass it")
+        self.user_features = {k: {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v.get("names")}
+                              for k, v in features.items()}
+        self.video_keys = {k: (int(h), int(w)) for k, (h, w) in (video_keys or {}).items()}
+        for k in self.video_keys:
+            if "/" in k:
+                raise ValueError(f"video key must not contain '/': {k!r}")
+        self.data_features = {**self.user_features, **DEFAULT_FEATURES}
+        self._schema = self._make_schema()
+        self.tmp = self.root.parent / f".{self.root.name}.tmp-{uuid.uuid4().hex[:8]}"
+        self.tmp.mkdir(parents=True)
+        self.tasks: dict[str, int] = {}
+        self.episodes: list[dict] = []
+        self.episode_stats: list[dict] = []
+        self.total_frames = 0
+        # data file state
+        self._data_idx = 0
+        self._data_writer: pq.ParquetWriter | None = None
+        self._data_bytes = 0
+        # video state per key
+        self._vid_next_idx = {k: 0 for k in self.video_keys}
+        self._vid_cur: dict[str, tuple[int, _video.Mp4Concat] | None] = {k: None for k in self.video_keys}
+        self._vid_linked: dict[tuple[str, str], int] = {}
+        self._vid_info: dict[str, dict] = {}
+        self.bytes_linked = self.bytes_copied = self.bytes_encoded = 0
+        self._done = False
+
+    # ------------------------------------------------------------------ schema
+    def _make_schema(self) -> pa.Schema:
+        fields = [pa.field(k, _arrow_type(v)) for k, v in self.data_features.items()]
+        hf = {k: _hf_feature(v) for k, v in self.data_features.items()}
+        fp = hashlib.sha256(json.dumps(hf, sort_keys=True).encode()).hexdigest()[:16]
+        meta = {"huggingface": json.dumps({"info": {"features": hf}, "fingerprint": fp})}
+        return pa.schema(fields, metadata=meta)
+
+    # ------------------------------------------------------------------ episodes
+    def add_episode(self, task: str, data: Mapping[str, np.ndarray],
+                    videos: Mapping[str, Any] | None = None,
+                    video_stats: Mapping[str, Mapping[str, Any]] | None = None) -> int:
+        """Append one episode; returns its episode_index."""
+        if self._done:
+            raise RuntimeError("writer already finalized")
+        videos = dict(videos or {})
+        missing = set(self.user_features) - set(data)
+        extra = set(data) - set(self.user_features)
+        if missing or extra:
+            raise ValueError(f"episode data keys mismatch: missing {sorted(missing)}, unexpected {sorted(extra)}")
+        if set(videos) != set(self.video_keys):
+            raise ValueError(f"videos must have keys {sorted(self.video_keys)}, got {sorted(videos)}")
+        lengths = {k: len(v) for k, v in data.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"features have different lengths: {lengths}")
+        n = next(iter(lengths.values())) if lengths else None
+        for k, v in videos.items():
+            if not isinstance(v, VideoRef):
+                if n is None:
+                    n = len(v)
+                if len(v) != n:
+                    raise ValueError(f"video {k} has {len(v)} frames, data has {n}")
+        if n is None:
+            vr = next(iter(videos.values()))
+            n = int(round((vr.to_timestamp - vr.from_timestamp) * self.fps))
+        if n <= 0:
+            raise ValueError("empty episode")
+        ep = len(self.episodes)
+        if task not in self.tasks:
+            self.tasks[task] = len(self.tasks)
+        tidx = self.tasks[task]
+        row: dict[str, Any] = {"episode_index": ep, "tasks": [task], "length": n}
+        stats: dict[str, dict] = {}
+
+        # ---- videos first (a failure leaves the data files untouched)
+        vrow = {}
+        for key in self.video_keys:
+            v = videos[key]
+            if isinstance(v, VideoRef):
+                fidx, frm, to = self._add_ref(key, v, n)
+                if video_stats and key in video_stats:
+                    stats[key] = {s: np.asarray(video_stats[key][s]) for s in STAT_KEYS if s in video_stats[key]}
+                else:
+                    fr = _video.decode_frames(v.path, v.from_timestamp, v.to_timestamp, self.fps)
+                    stats[key] = image_stats(fr)
+            else:
+                frames = np.asarray(v)
+                h, w = self.video_keys[key]
+                if frames.shape[1:] != (h, w, 3):
+                    raise ValueError(f"video {key}: frames {frames.shape[1:]} != {(h, w, 3)}")
+                fidx, frm, to = self._add_encoded(key, frames)
+                stats[key] = (image_stats(frames) if not (video_stats and key in video_stats)
+                              else {s: np.asarray(video_stats[key][s]) for s in STAT_KEYS})
+            c, f = _chunk_file(fidx, self.chunks_size)
+            vrow[f"videos/{key}/chunk_index"] = c
+            vrow[f"videos/{key}/file_index"] = f
+            vrow[f"videos/{key}/from_timestamp"] = float(frm)
+            vrow[f"videos/{key}/to_timestamp"] = float(to)
+
+        # ---- data
+        cols = {}
+        for k, ft in self.user_features.items():
+            arr = np.asarray(data[k], dtype=ft["dtype"])
+            if list(ft["shape"]) == [1]:
+                arr = arr.reshape(n)
+                cols[k] = pa.array(arr, type=_ARROW[ft["dtype"]])
+                stats[k] = feature_stats(arr.reshape(n, 1), keep_int=ft["dtype"].startswith("int"))
+            else:
+                arr = arr.reshape(n, ft["shape"][0])
+                cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1), type=_ARROW[ft["dtype"]]),
+                                                            ft["shape"][0])
+                stats[k] = feature_stats(arr, keep_int=ft["dtype"].startswith("int"))
+        fi = np.arange(n, dtype=np.int64)
+        ts = (fi / self.fps).astype(np.float32)
+        default = {"timestamp": ts, "frame_index": fi, "episode_index": np.full(n, ep, np.int64),
+                   "index": fi + self.total_frames, "task_index": np.full(n, tidx, np.int64)}
+        for k, arr in default.items():
+            cols[k] = pa.array(arr)
+            stats[k] = feature_stats(arr.reshape(n, 1), keep_int=arr.dtype == np.int64)
+        table = pa.Table.from_arrays([cols[k] for k in self.data_features], schema=self._schema)
+        didx = self._write_data(table)
+        c, f = _chunk_file(didx, self.chunks_size)
+        row.update({"data/chunk_index": c, "data/file_index": f,
+                    "dataset_from_index": self.total_frames, "dataset_to_index": self.total_frames + n})
+        row.update(vrow)
+        self.total_frames += n
+        self.episodes.append(row)
+        self.episode_stats.append(stats)
+        return ep
+
+    def _write_data(self, table: pa.Table) -> int:
+        if self._data_writer is None:
+            c, f = _chunk_file(self._data_idx, self.chunks_size)
+            p = self.tmp / DATA_PATH.format(chunk_index=c, file_index=f)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self._data_writer = pq.ParquetWriter(p, self._schema, compression="snappy")
+            self._data_bytes = 0
+        self._data_writer.write_table(table, row_group_size=max(1, table.num_rows))
+        self._data_bytes += table.nbytes
+        idx = self._data_idx
+        if self._data_bytes >= self.data_files_size_in_mb * 1024 * 1024:
+            self._data_writer.close()
+            self._data_writer = None
+            self._data_idx += 1
+        return idx
+
+    def _video_path(self, key: str, fidx: int) -> Path:
+        c, f = _chunk_file(fidx, self.chunks_size)
+        return self.tmp / VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f)
+
+    def _add_encoded(self, key: str, frames: np.ndarray) -> tuple[int, float, float]:
+        mp4 = _video.encode_episode(frames, self.fps, codec=self.codec, gop=self.gop, crf=self.crf,
+                                    pix_fmt=self.pix_fmt)
+        if self._vid_cur[key] is None:
+            fidx = self._vid_next_idx[key]
+            self._vid_next_idx[key] += 1
+            p = self._video_path(key, fidx)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self._vid_cur[key] = (fidx, _video.Mp4Concat(p, self.fps))
+        fidx, cat = self._vid_cur[key]
+        frm, to = cat.append(mp4, len(frames))
+        self.bytes_encoded += len(mp4)
+        if key not in self._vid_info:
+            h, w = self.video_keys[key]
+            self._vid_info[key] = {"codec": "av1" if "av1" in self.codec else "h264", "pix_fmt": self.pix_fmt,
+                                   "height": h, "width": w}
+        if cat.bytes >= self.video_files_size_in_mb * 1024 * 1024:
+            cat.close()
+            self._vid_cur[key] = None
+        return fidx, frm, to
+
+    def _add_ref(self, key: str, ref: VideoRef, n: int) -> tuple[int, float, float]:
+        src = Path(ref.path).resolve()
+        if not src.is_file():
+            raise FileNotFoundError(f"video {src} not found")
+        if ref.to_timestamp <= ref.from_timestamp:
+            raise ValueError(f"VideoRef to_timestamp {ref.to_timestamp} <= from_timestamp {ref.from_timestamp}")
+        span = (ref.to_timestamp - ref.from_timestamp) * self.fps
+        if abs(span - n) > 0.5:
+            raise ValueError(f"VideoRef spans {span:.2f} frames at {self.fps} fps but the episode has {n} rows")
+        lk = (key, str(src))
+        if lk not in self._vid_linked:
+            fidx = self._vid_next_idx[key]
+            self._vid_next_idx[key] += 1
+            how = _link_or_copy(src, self._video_path(key, fidx))
+            size = src.stat().st_size
+            if how == "linked":
+                self.bytes_linked += size
+            else:
+                self.bytes_copied += size
+            self._vid_linked[lk] = fidx
+            if key not in self._vid_info:
+                pr = _video.probe(src)
+                self._vid_info[key] = {"codec": pr["codec"], "pix_fmt": pr["pix_fmt"],
+                                       "height": pr["height"], "width": pr["width"]}
+        return self._vid_linked[lk], float(ref.from_timestamp), float(ref.to_timestamp)
+
+    # ------------------------------------------------------------------ finalize
+    def _features_json(self) -> dict:
+        feats = {}
+        for key in self.video_keys:
+            info = self._vid_info.get(key) or {"codec": "av1" if "av1" in self.codec else "h264",
+                                               "pix_fmt": self.pix_fmt, "height": self.video_keys[key][0],
+                                               "width": self.video_keys[key][1]}
+            h, w = info["height"], info["width"]
+            feats[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+                          "info": {"video.height": h, "video.width": w, "video.codec": info["codec"],
+                                   "video.pix_fmt": info["pix_fmt"], "video.is_depth_map": False,
+                                   "video.fps": self.fps, "video.channels": 3, "has_audio": False}}
+        feats.update(self.data_features)
+        return feats
+
+    def _episodes_table(self) -> pa.Table:
+        cols: dict[str, list] = {}
+        base = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+                "dataset_from_index", "dataset_to_index"]
+        for k in base:
+            cols[k] = [r[k] for r in self.episodes]
+        fields = [pa.field("episode_index", pa.int64()), pa.field("tasks", pa.list_(pa.string())),
+                  pa.field("length", pa.int64())] + [pa.field(k, pa.int64()) for k in base[3:]]
+        for key in self.video_keys:
+            for s, t in (("chunk_index", pa.int64()), ("file_index", pa.int64()),
+                         ("from_timestamp", pa.float64()), ("to_timestamp", pa.float64())):
+                name = f"videos/{key}/{s}"
+                cols[name] = [r[name] for r in self.episodes]
+                fields.append(pa.field(name, t))
+        order = list(self.video_keys) + list(self.data_features)
+        for feat in order:
+            is_img = feat in self.video_keys
+            is_int = (not is_img) and self.data_features[feat]["dtype"].startswith("int")
+            for s in STAT_KEYS:
+                name = f"stats/{feat}/{s}"
+                vals = [np.asarray(st[feat][s]).tolist() for st in self.episode_stats]
+                if s == "count":
+                    t = pa.list_(pa.int64())
+                elif is_img:
+                    t = pa.list_(pa.list_(pa.list_(pa.float64())))
+                elif is_int and s in ("min", "max"):
+                    t = pa.list_(pa.int64())
+                else:
+                    t = pa.list_(pa.float64())
+                cols[name] = vals
+                fields.append(pa.field(name, t))
+        cols["meta/episodes/chunk_index"] = [0] * len(self.episodes)
+        cols["meta/episodes/file_index"] = [0] * len(self.episodes)
+        fields += [pa.field("meta/episodes/chunk_index", pa.int64()), pa.field("meta/episodes/file_index", pa.int64())]
+        schema = pa.schema(fields)
+        return pa.Table.from_pydict({f.name: cols[f.name] for f in fields}, schema=schema)
+
+    def _tasks_table(self) -> pa.Table:
+        names = sorted(self.tasks, key=self.tasks.get)
+        t = pa.table({"task_index": pa.array([self.tasks[x] for x in names], pa.int64()),
+                      "__index_level_0__": pa.array(names, pa.large_string())})
+        pandas_meta = {
+            "index_columns": ["__index_level_0__"],
+            "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "str",
+                                "metadata": {"encoding": "UTF-8"}}],
+            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                         "numpy_type": "int64", "metadata": None},
+                        {"name": None, "field_name": "__index_level_0__", "pandas_type": "object",
+                         "numpy_type": "str", "metadata": None}],
+            "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
+            "pandas_version": "3.1.2"}
+        return t.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+
+    def finalize(self) -> dict:
+        """Close files, write meta/, move the dataset into place; returns a summary dict."""
+        if self._done:
+            raise RuntimeError("writer already finalized")
+        if not self.episodes:
+            self.abort()
+            raise ValueError("no episodes were added")
+        try:
+            if self._data_writer is not None:
+                self._data_writer.close()
+                self._data_writer = None
+            for key, cur in self._vid_cur.items():
+                if cur is not None:
+                    cur[1].close()
+                    self._vid_cur[key] = None
+            ep_path = self.tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+            ep_path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(self._episodes_table(), ep_path, compression="snappy")
+            pq.write_table(self._tasks_table(), self.tmp / "meta" / "tasks.parquet", compression="snappy")
+            stats = aggregate_stats(self.episode_stats)
+            order = list(self.video_keys) + list(self.data_features)
+            stats = {k: stats[k] for k in order}
+            (self.tmp / "meta" / "stats.json").write_text(json.dumps(_jsonable(stats), indent=4))
+            info = {
+                "codebase_version": CODEBASE_VERSION, "robot_type": self.robot_type,
+                "total_episodes": len(self.episodes), "total_frames": self.total_frames,
+                "total_tasks": len(self.tasks), "chunks_size": self.chunks_size,
+                "data_files_size_in_mb": self.data_files_size_in_mb,
+                "video_files_size_in_mb": self.video_files_size_in_mb, "fps": self.fps,
+                "splits": {"train": f"0:{len(self.episodes)}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH if self.video_keys else None,
+                "features": self._features_json(),
+            }
+            (self.tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+            if self.root.exists():
+                if not self.overwrite:
+                    raise FileExistsError(self.root)
+                shutil.rmtree(self.root)
+            os.replace(self.tmp, self.root)
+        except BaseException:
+            self.abort()
+            raise
+        self._done = True
+        return {"root": str(self.root), "episodes": len(self.episodes), "frames": self.total_frames,
+                "tasks": len(self.tasks), "data_files": len({(r["data/chunk_index"], r["data/file_index"]) for r in self.episodes}),
+                "video_files": dict(self._vid_next_idx),
+                "bytes_linked": self.bytes_linked, "bytes_copied": self.bytes_copied,
+                "bytes_encoded": self.bytes_encoded}
+
+    def abort(self) -> None:
+        """Drop everything written so far (nothing is left next to ``root``)."""
+        try:
+            if self._data_writer is not None:
+                self._data_writer.close()
+        except Exception:
+            pass
+        self._data_writer = None
+        for cur in self._vid_cur.values():
+            if cur is not None:
+                try:
+                    cur[1].close()
+                except Exception:
+                    pass
+        self._vid_cur = {k: None for k in self._vid_cur}
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self._done = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            if not self._done:
+                self.abort()
+            return False
+        if not self._done:
+            self.finalize()
+        return False
