@@ -99,20 +99,42 @@ def feature_stats(x: np.ndarray, keep_int: bool = False) -> dict:
     return out
 
 
+def _hist_quantiles(counts: np.ndarray, qs) -> np.ndarray:
+    """np.quantile(..., method='linear') of integer data given its value histogram."""
+    cum = np.cumsum(counts)
+    n = cum[-1]
+    out = []
+    for q in qs:
+        pos = q * (n - 1)
+        lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+        vlo = np.searchsorted(cum, lo, side="right")
+        vhi = np.searchsorted(cum, hi, side="right")
+        out.append(vlo + (vhi - vlo) * (pos - lo))
+    return np.array(out, np.float64)
+
+
 def image_stats(frames: np.ndarray) -> dict:
-    """Per-channel stats of uint8 frames [N,H,W,3] on a 0-1 scale, each shaped (3,1,1)."""
+    """Per-channel stats of uint8 frames [N,H,W,3] on a 0-1 scale, each shaped (3,1,1).
+    Exact (histogram based) over up to MAX_IMAGE_STAT_FRAMES evenly sampled frames."""
+    frames = np.asarray(frames)
     n = frames.shape[0]
     if n > MAX_IMAGE_STAT_FRAMES:
         idx = np.linspace(0, n - 1, MAX_IMAGE_STAT_FRAMES).round().astype(int)
         frames = frames[idx]
-    # downsample big frames for speed; stats are per channel
-    step = max(1, int(np.ceil(max(frames.shape[1], frames.shape[2]) / 128)))
-    px = frames[:, ::step, ::step, :].reshape(-1, 3).astype(np.float64) / 255.0
-    s = {"min": px.min(0), "max": px.max(0), "mean": px.mean(0), "std": px.std(0)}
-    qs = np.quantile(px, QUANTILES, axis=0)
-    for q, v in zip(("q01", "q10", "q50", "q90", "q99"), qs):
-        s[q] = v
-    out = {k: v.reshape(3, 1, 1) for k, v in s.items()}
+    px = frames.reshape(-1, 3)
+    vals = np.arange(256, dtype=np.float64)
+    s = {k: np.zeros(3) for k in ("min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99")}
+    for c in range(3):
+        h = np.bincount(px[:, c], minlength=256).astype(np.float64)
+        tot = h.sum()
+        nz = np.nonzero(h)[0]
+        mean = (h * vals).sum() / tot
+        s["min"][c], s["max"][c] = nz[0], nz[-1]
+        s["mean"][c] = mean
+        s["std"][c] = np.sqrt(max((h * (vals - mean) ** 2).sum() / tot, 0.0))
+        for k, v in zip(("q01", "q10", "q50", "q90", "q99"), _hist_quantiles(h, QUANTILES)):
+            s[k][c] = v
+    out = {k: (v / 255.0).reshape(3, 1, 1) for k, v in s.items()}
     out["count"] = np.array([frames.shape[0]], dtype=np.int64)
     return out
 
@@ -206,6 +228,11 @@ class LeRobotV3Writer:
         self._vid_info: dict[str, dict] = {}
         self.bytes_linked = self.bytes_copied = self.bytes_encoded = 0
         self._done = False
+
+    @property
+    def staging_dir(self) -> Path:
+        """The temp directory that becomes ``root`` at finalize (for sidecar files)."""
+        return self.tmp
 
     # ------------------------------------------------------------------ schema
     def _make_schema(self) -> pa.Schema:
