@@ -115,19 +115,19 @@ def sample_timing(rng: np.random.Generator, type_: str, plan: Plan, family: str,
     for _ in range(500):
         if type_ == "hesitation":
             x = int(rng.integers(5, 21))
-            Teff = int(rng.integers(max(lo_T - x, 25), max(min(60, hi_T - x), 26) + 1))
+            Teff = int(rng.integers(max(lo_T - 1 - x, 25), max(min(60, hi_T - 1 - x), 26) + 1))
             T = Teff + 1 + x
             v = rng.uniform(0.12, 0.85)
             m = int(round(v * (T - 1 - x)))
             n = m + x
-            if 0 < m < n <= T - 3 and T <= hi_T + 1:
+            if 0 < m < n <= T - 3 and lo_T <= T <= hi_T:
                 return T, m, n
         else:  # retry / failure
             s_eng, lo, hi = _grasp_window(plan, family)
             x = int(rng.integers(5, 17))
-            Tp = int(rng.integers(30, 56))
+            Tp = int(rng.integers(max(30, lo_T - 2 * x), max(31, min(56, hi_T - 2 * x + 1))))
             T = Tp + 2 * x
-            if T > hi_T + 10:
+            if not lo_T <= T <= hi_T:
                 continue
             v = rng.uniform(lo, hi)
             m = int(round(v * Tp))
@@ -282,8 +282,9 @@ def run_synth(out: str | os.PathLike, episodes: int = 30, seed: int = 0, fps: in
     """Generate ``episodes`` synthetic episodes into a LeRobot v3.0 dataset at ``out``.
 
     Besides the dataset, ``out`` holds ``annotations.parquet`` (episode_index, type, m, n, T,
-    success, task, family, variant) and ``progress.parquet`` (episode_index, frame_index,
-    progress).  ``resolution`` is (height, width).  Deterministic for a seed.  Returns a summary.
+    success, task, family, variant) and ``progress.parquet`` (index, episode_index, frame_index,
+    progress; ``index`` is the dataset's global frame index).  Episode lengths T lie in
+    ``length_range`` (frames at ``fps``; the behaviour timings are sampled in frame units).  ``resolution`` is (height, width).  Deterministic for a seed.  Returns a summary.
     """
     t0 = time.perf_counter()
     H, W = int(resolution[0]), int(resolution[1])
@@ -293,7 +294,7 @@ def run_synth(out: str | os.PathLike, episodes: int = 30, seed: int = 0, fps: in
                                   "action": {"dtype": "float32", "shape": [7], "names": ACTION_NAMES}},
                         video_keys={VIDEO_KEY: (H, W)}, codec=codec, gop=gop, overwrite=overwrite,
                         data_files_size_in_mb=data_files_size_in_mb, video_files_size_in_mb=video_files_size_in_mb)
-    ann, prog = [], {"episode_index": [], "frame_index": [], "progress": []}
+    ann, prog = [], {"index": [], "episode_index": [], "frame_index": [], "progress": []}
     try:
         args = [(seed, sp, H, W, tuple(length_range)) for sp in specs]
         if workers and workers > 1:
@@ -308,6 +309,7 @@ def run_synth(out: str | os.PathLike, episodes: int = 30, seed: int = 0, fps: in
             w.add_episode(ep["task"], {"observation.state": ep["state"], "action": ep["action"]},
                           {VIDEO_KEY: ep["frames"]})
             ann.append({k: ep[k] for k in ("index", "type", "m", "n", "T", "success", "task", "family", "variant")})
+            prog["index"] += list(range(len(prog["index"]), len(prog["index"]) + ep["T"]))
             prog["episode_index"] += [ep["index"]] * ep["T"]
             prog["frame_index"] += list(range(ep["T"]))
             prog["progress"] += ep["progress"].tolist()
@@ -326,7 +328,8 @@ def run_synth(out: str | os.PathLike, episodes: int = 30, seed: int = 0, fps: in
             "variant": pa.array([a["variant"] for a in ann], pa.string()),
         })
         pq.write_table(at, w.staging_dir / "annotations.parquet")
-        pt = pa.table({"episode_index": pa.array(prog["episode_index"], pa.int64()),
+        pt = pa.table({"index": pa.array(prog["index"], pa.int64()),
+                       "episode_index": pa.array(prog["episode_index"], pa.int64()),
                        "frame_index": pa.array(prog["frame_index"], pa.int64()),
                        "progress": pa.array(prog["progress"], pa.float64())})
         pq.write_table(pt, w.staging_dir / "progress.parquet")

@@ -34,7 +34,7 @@ def test_annotations_consistent_with_dataset(gen):
     for a, e in zip(ann, eps):
         assert a["episode_index"] == e["episode_index"] and a["T"] == e["length"] == (data == a["episode_index"]).sum()
         assert e["tasks"] == [a["task"]] and a["success"] is True
-        assert 30 <= a["T"] <= 90
+        assert 30 <= a["T"] <= 80
         if a["type"] == "expert":
             assert a["m"] is None and a["n"] is None
         else:
@@ -50,6 +50,8 @@ def test_progress_labels_have_gt_shape(gen):
         sel = ei == a["episode_index"]
         prog = p[sel]
         assert list(fi[sel]) == list(range(a["T"]))
+        e0 = int(np.argmax(sel))
+        assert list(np.array(pr["index"])[sel]) == list(range(e0, e0 + a["T"]))
         np.testing.assert_allclose(prog, gt_curve(a["type"], a["m"], a["n"], a["T"]), atol=1e-12)
         assert prog[0] == 0 and prog[-1] == pytest.approx(1.0)
         if a["type"] == "expert":

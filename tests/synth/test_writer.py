@@ -173,6 +173,20 @@ def test_videoref_no_reencode(ds, tmp_path):
     data = pq.read_table(root2 / "data/chunk-000/file-000.parquet").to_pydict()
     assert data["index"] == list(range(25)) and data["frame_index"][:15] == list(range(15))
     assert data["timestamp"][15] == 0.0
+    # the real lerobot reads the kept episodes' frames from inside the linked file
+    res = lerobot_read(root2, [0, 14, 15, 24], [KEY])
+    assert res["len"] == 25 and res["num_episodes"] == 2
+    for i, src_i in [(0, 20), (14, 34), (15, 46), (24, 55)]:
+        assert _psnr(res["frames"][i][KEY], src_frames[src_i]) > 40, i
+
+
+def test_h264(tmp_path):
+    eps = _episodes((10, 12))
+    s = _write(tmp_path / "h", eps, codec="h264")
+    info = json.loads((tmp_path / "h/meta/info.json").read_text())
+    assert info["features"][KEY]["info"]["video.codec"] == "h264"
+    fr = decode_frames(tmp_path / f"h/videos/{KEY}/chunk-000/file-000.mp4", 1.0, 2.2, 10)
+    assert fr.shape[0] == 12 and _psnr(fr, eps[1]["frames"]) > 25
 
 
 def test_rollover_and_chunks(tmp_path):
