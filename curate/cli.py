@@ -8,6 +8,7 @@ Exit codes: 0 all done, 2 bad recipe/arguments or unusable output (nothing done)
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import re
 import sys
@@ -162,6 +163,46 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
     r = load_recipe(recipe, overrides, out=out, sources=sources, fps=fps, resolution=resolution)
     start_ray(g)
     finish(_run(IngestStage(ingest_out_dir(r), r), g))
+
+
+@command("score")
+@recipe_argument
+@click.option("--checkpoint", type=click.Path(exists=True, file_okay=False), default=None,
+              help="WVM checkpoint folder (recipe score.checkpoint).")
+@click.option("--ingest", "ingest_dir", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Ingest output folder (default <output>/ingest).")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output root (recipe 'output'); tables go to <out>/quality.")
+@click.option("--stride", type=click.IntRange(1, 4), default=None, help="Window anchor stride (< h+1; default 1).")
+@click.option("--steps", type=click.IntRange(1), default=None, help="Euler steps from noise (default 1, paper).")
+@click.option("--samples", type=click.IntRange(1), default=None,
+              help="Noise samples per window, reusing the cached video keys/values (value_std).")
+@click.option("--seed", type=click.IntRange(0), default=None, help="Noise seed (default: the recipe seed).")
+@click.option("--batch-size", type=click.IntRange(1), default=None, help="Episodes in flight per actor (default 8).")
+@click.option("--block", type=click.IntRange(1), default=None,
+              help="Windows per episode encoded + video-cached at once (default 8).")
+@click.option("--exact/--fast", default=None,
+              help="Batch-invariant model calls (bit-identical for any batch size; default on CPU) or "
+                   "cross-episode concatenated calls (default on GPU).")
+@click.option("--episodes-per-unit", type=click.IntRange(1), default=None, help="Episodes per work unit (default 64).")
+@click.option("--gpus-per-actor", type=click.FloatRange(0), default=None, help="GPUs per scoring actor (default 0: CPU).")
+@click.option("--max-actors", type=click.IntRange(1), default=None, help="At most this many scoring actors.")
+@click.option("--device", default=None, help="auto | cpu | cuda | cuda:N (default auto).")
+@set_option
+def score_cmd(g: Globals, recipe, checkpoint, ingest_dir, out, stride, steps, samples, seed, batch_size, block, exact,
+              episodes_per_unit, gpus_per_actor, max_actors, device, overrides):
+    """Per-frame values for every trajectory -> <output>/quality/{values,chunks,episodes,segments}.parquet."""
+    from .stages.score import ScoreStage, quality_out_dir
+
+    named = {"checkpoint": checkpoint, "ingest": ingest_dir, "stride": stride, "steps": steps, "samples": samples,
+             "seed": seed, "batch_size": batch_size, "block": block, "exact": exact,
+             "episodes_per_unit": episodes_per_unit, "gpus_per_actor": gpus_per_actor, "max_actors": max_actors,
+             "device": device}
+    extra = [f"score.{k}={json.dumps(v)}" for k, v in named.items() if v is not None]
+    r = load_recipe(recipe, list(extra) + list(overrides), out=out)
+    stage = ScoreStage(quality_out_dir(r), r)
+    start_ray(g)
+    finish(_run(stage, g))
 
 
 def _run(stage, g: Globals) -> StageReport:

@@ -1,0 +1,108 @@
+"""Inference core (no Ray): chaining, overlap averaging, determinism, batching invariance."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from curate.value.inference import (EpisodeInput, InferenceConfig, ScoringEngine, predict_chunks, score_episode,
+                                    score_episodes, window_encoder, window_noise)
+from curate.value.windows import OverlapAverager, score_anchors
+from tests.score.conftest import smooth_episode, tiny_model, tiny_vae
+
+
+@pytest.fixture(scope="module")
+def mv():
+    torch.set_num_threads(1)
+    return tiny_model(), tiny_vae()
+
+
+@pytest.fixture(scope="module")
+def eps():
+    rng = np.random.default_rng(1)
+    return [EpisodeInput(f"ep{i}", smooth_episode(rng, T), torch.randn(int(rng.integers(2, 8)), 64, generator=torch.Generator().manual_seed(i)))
+            for i, T in enumerate([7, 2, 11, 5, 9, 1])]
+
+
+def _run(mv, eps, **kw):
+    m, vae = mv
+    return {r.key: r for r in score_episodes(m, vae, eps, InferenceConfig(**kw))}
+
+
+def test_reference_loop_equals_engine(mv, eps):
+    """The engine is the plain chained loop of the paper: prefix = current estimate of t-h."""
+    m, vae = mv
+    enc = window_encoder()
+    for ep in eps[:3]:
+        T = len(ep.frames)
+        avg = OverlapAverager(T)
+        for t in score_anchors(T):
+            cur = enc(vae, ep.frames, np.array([t]), 4)
+            from curate.models.text import pad_embeddings
+            text, lens = pad_embeddings([ep.text], m.cfg.video.text_len)
+            cache = m.build_cache(cur, text, lens)
+            y = predict_chunks(m, cache, torch.tensor([avg.prefix(int(t))]), window_noise(0, ep.key, int(t), 1, 4)[None])
+            avg.add(int(t), y[0, 0].double().numpy())
+        got = _run(mv, [ep], batch_size=1, block=1)[ep.key]
+        assert np.array_equal(got.values, avg.estimate())
+        assert got.n_windows == len(score_anchors(T)) and np.isfinite(got.values).all()
+
+
+def test_deterministic_and_seeded(mv, eps):
+    a = _run(mv, eps, samples=3, steps=2)
+    b = _run(mv, eps, samples=3, steps=2)
+    c = _run(mv, eps, samples=3, steps=2, seed=1)
+    for k in a:
+        assert np.array_equal(a[k].values, b[k].values) and np.array_equal(a[k].std, b[k].std)
+    assert any(not np.array_equal(a[k].values, c[k].values) for k in a)
+    assert all((a[k].std > 0).all() for k in a)  # several samples: a spread
+
+
+def test_batch_size_invariant_bit_identical(mv, eps):
+    one = _run(mv, eps, batch_size=1, samples=2)
+    four = _run(mv, eps, batch_size=4, samples=2)
+    assert set(one) == set(four) == {e.key for e in eps}
+    for k in one:
+        assert np.array_equal(one[k].values, four[k].values), k
+        assert np.array_equal(one[k].std, four[k].std), k
+    # the same episode scored alone or among others, in another order
+    alone = _run(mv, [eps[2]], batch_size=1, samples=2)
+    rev = _run(mv, eps[::-1], batch_size=3, samples=2)
+    assert np.array_equal(alone["ep2"].values, one["ep2"].values)
+    assert all(np.array_equal(rev[k].values, one[k].values) for k in one)
+
+
+def test_fast_mode_matches_exact(mv, eps):
+    exact = _run(mv, eps, batch_size=4, samples=2)
+    fast = _run(mv, eps, batch_size=4, samples=2, exact=False)
+    for k in exact:
+        np.testing.assert_allclose(fast[k].values, exact[k].values, atol=1e-5)
+
+
+def test_score_episode_api(mv, eps):
+    m, vae = mv
+    ep = eps[0]
+    v, s = score_episode(m, vae, ep.frames, ep.text, episode_key=ep.key)
+    ref = _run(mv, eps, batch_size=4)[ep.key]
+    assert v.shape == s.shape == (len(ep.frames),)
+    assert np.array_equal(v, ref.values) and (s == 0).all()
+    v2, _ = score_episode(m, vae, ep.frames, ep.text, episode_key=ep.key, stride=3)
+    assert v2.shape == v.shape and np.isfinite(v2).all()
+
+
+def test_noise_independent_of_sample_count():
+    a = window_noise(0, "k", 5, 4, 4)
+    b = window_noise(0, "k", 5, 2, 4)
+    assert torch.equal(a[:2], b) and not torch.equal(a[0], a[1])
+    assert not torch.equal(window_noise(0, "k", 6, 1, 4), a[:1])
+
+
+def test_continuous_batching_refills(mv, eps):
+    m, vae = mv
+    eng = ScoringEngine(m, vae, InferenceConfig(batch_size=2, block=4))
+    order = [r.key for r in eng.run(eps)]
+    assert sorted(order) == sorted(e.key for e in eps)
+    assert order[0] == "ep1"  # the 2-frame episode finishes first and frees its slot
+    assert eng.stats.windows == sum(len(score_anchors(len(e.frames))) for e in eps)
+    with pytest.raises(ValueError):
+        ScoringEngine(m, vae, InferenceConfig(stride=5))
