@@ -374,7 +374,7 @@ class ScoreWorker(Worker):
     def run(self, unit: Unit) -> UnitResult:
         st = self.stage
         result = UnitResult(unit.id, ok=True)
-        tables: dict[str, list] = {t: [] for t in TABLES}
+        done: dict[str, dict] = {}
         engine = self.engine_cls(self.model, self.vae, self.icfg, device=self.device)
         for res in engine.run(self._inputs(unit.payload["episodes"], result)):
             e, store = res.meta["ep"], res.meta["store"]
@@ -383,14 +383,15 @@ class ScoreWorker(Worker):
             except Exception as exc:
                 self._fail(result, e, exc)
                 continue
-            for t in TABLES:
-                tables[t].append(rows[t])
+            done[e["episode_key"]] = rows
             result.items_ok += 1
-        part = st.out_dir / "_parts" / unit.id
-        for t in TABLES:
-            import pyarrow as pa
+        import pyarrow as pa
 
-            tab = pa.concat_tables(tables[t]) if tables[t] else _schema(COLUMNS[t]).empty_table()
+        order = [e["episode_key"] for e in unit.payload["episodes"] if e["episode_key"] in done]
+        part = st.out_dir / "_parts" / unit.id
+        for t in TABLES:  # rows in catalog order, whatever order the episodes finished in
+            parts = [done[k][t] for k in order]
+            tab = pa.concat_tables(parts) if parts else _schema(COLUMNS[t]).empty_table()
             atomic.write_parquet(part / f"{t}.parquet", tab)
             result.outputs.append(f"_parts/{unit.id}/{t}.parquet")
         return result
