@@ -37,8 +37,8 @@ has shapes determined by one episode alone: blocks are encoded/cached per episod
 value stream runs per episode (its ``samples`` rows), so values are bit-identical whatever
 ``batch_size`` is; the continuous batching then only schedules (blocks amortise the VAE
 and the video stream, which dominate the cost). With ``exact=False`` (the default on
-GPU) the blocks of all episodes that need one are concatenated into one VAE + video call
-and the value stream runs once per step for all slots: fastest, equal to exact mode up to
+GPU) the blocks of all episodes that need one are concatenated into one video-stream call
+(the VAE still encodes per episode block) and the value stream runs once per step for all slots: fastest, equal to exact mode up to
 float rounding.
 """
 from __future__ import annotations
@@ -255,9 +255,9 @@ class ScoringEngine:
             return
         groups = [[s] for s in slots] if self.exact else [slots]
         for g in groups:
-            enc = [self._encode_block(s) for s in g] if self.exact or len(g) == 1 else None
-            if enc is None:  # fast: one VAE call for every block that is due
-                enc = self._encode_blocks_joint(g)
+            # the VAE runs per episode block (a window encoding is episode-local); fast mode
+            # concatenates the blocks of every due episode into one video-stream call
+            enc = [self._encode_block(s) for s in g]
             curs = torch.cat([c for _, c in enc], 0)
             texts = [_text_batch(self.model, s.ep.text, len(a), self.device) for s, (a, _) in zip(g, enc)]
             text = torch.cat([t for t, _ in texts], 0)
@@ -269,32 +269,6 @@ class ScoringEngine:
                 s.cache = _cache_rows(cache, slice(off, off + len(a))) if len(g) > 1 else cache
                 s.block_start, s.cache_n = s.k, len(a)
                 off += len(a)
-
-    def _encode_blocks_joint(self, g: list[_Slot]):
-        # one VAE call for all due blocks: stack their (already clamped) clips as one "episode"
-        parts, offs = [], []
-        for s in g:
-            a = s.anchors[s.k: s.k + self.cfg.block]
-            T = s.T
-            idx = np.stack([clip_indices(int(t), T, self.h) for t in a])  # [n, 2h+1]
-            parts.append((s, a, idx))
-        # frames of every clip, in order, then anchors pointing at each clip's last current frame
-        clips, anchors_all = [], []
-        base = 0
-        for s, a, idx in parts:
-            # clip rows o[t-h .. t]: build a pseudo-episode of prefix+current frames per window
-            for row in idx[:, : self.h + 1]:
-                clips.append(s.ep.frames[row])
-                anchors_all.append(base + self.h)
-                base += self.h + 1
-        frames = np.concatenate(clips, 0)
-        # windows over the pseudo-episode never clamp across clip borders: anchor = clip end
-        cur = self.encode(self.vae, frames, np.asarray(anchors_all), self.h, device=self.device)
-        out, off = [], 0
-        for s, a, _ in parts:
-            out.append((a, cur[off: off + len(a)]))
-            off += len(a)
-        return out
 
     # -- value side: one chained window per active episode
     @torch.no_grad()

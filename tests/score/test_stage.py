@@ -147,20 +147,20 @@ def test_missing_frames_recorded_as_errors(tmp_path, ray_local, ingested, checkp
 
     ing = tmp_path / "ingest"
     shutil.copytree(ingested, ing)
-    cat = pq.read_table(ing / "episodes.parquet")
+    cat = pq.read_table(ing / "episodes.parquet").slice(0, 2)
     shards = cat.column("frames_shard").to_pylist()
     shards[1] = "missing.tar"
     cat = cat.set_column(cat.column_names.index("frames_shard"), "frames_shard", pa.array(shards, pa.string()))
     pq.write_table(cat, ing / "episodes.parquet")
     r = recipe_for(tmp_path, ing, checkpoint)
     rep = run_stage(ScoreStage(quality_out_dir(r), r), RunOptions(quiet=True))
-    assert rep.exit_code == 3 and rep.items_ok == 4
+    assert rep.exit_code == 3 and rep.items_ok == 1
     err = pq.read_table(quality_out_dir(r) / "errors.parquet").to_pylist()
     assert [e["item"] for e in err] == [cat.column("episode_key")[1].as_py()]
-    assert pq.read_table(quality_out_dir(r) / "episodes.parquet").num_rows == 4
+    assert pq.read_table(quality_out_dir(r) / "episodes.parquet").num_rows == 1
 
 
-def test_kill_and_rerun(tmp_path, ingested, checkpoint, scored):
+def test_kill_and_rerun(tmp_path, ray_local, ingested, checkpoint, scored):
     """SIGKILL `curate score` part-way, rerun: the same tables, nothing lost or duplicated."""
     q_ref, _ = scored
     recipe = tmp_path / "recipe.yaml"
@@ -188,9 +188,12 @@ def test_kill_and_rerun(tmp_path, ingested, checkpoint, scored):
     n_done = len(list(ledger.glob("*.json"))) if ledger.is_dir() else 0
     assert killed and 1 <= n_done < 5, (killed, n_done, p.stderr.read()[-2000:])
     assert not (out / "quality" / "values.parquet").exists()
-    p2 = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert p2.returncode == 0, p2.stderr[-3000:]
-    assert f"({n_done} already done)" in p2.stderr
+    # rerun (in-process, on the session's Ray: the same stage the CLI builds)
+    from curate import recipe as rcp
+
+    r = rcp.load(recipe, [f"score.checkpoint={checkpoint}", f"score.ingest={ingested}", "score.episodes_per_unit=1"])
+    rep = run_stage(ScoreStage(quality_out_dir(r), r), RunOptions(quiet=True))
+    assert rep.exit_code == 0 and rep.units_skipped == n_done and rep.units_ok == 5 - n_done
     for t in TABLES:
         a = pq.read_table(q_ref / f"{t}.parquet").replace_schema_metadata(None)
         b = pq.read_table(out / "quality" / f"{t}.parquet").replace_schema_metadata(None)
