@@ -19,6 +19,13 @@ Two ways to add an episode's video:
 * ``videos={key: VideoRef(path, from_timestamp, to_timestamp)}`` -> no re-encode: the source
   file is hard-linked (copy as fallback) once into its own ``file-XXX.mp4`` and the episode's
   from/to timestamps point into it.
+
+Rollover: a data file is closed once the Arrow (uncompressed, >= on-disk) size of the rows
+written to it reaches ``data_files_size_in_mb``; a video file once its packet bytes reach
+``video_files_size_in_mb``; the check runs after each episode, so a file holds at least one
+episode and may exceed the limit by one episode.  Data and video roll independently;
+``chunks_size`` files per chunk folder.  Identical inputs give identical bytes (SVT-AV1 runs
+with one logical processor, MP4s are muxed bitexact).
 """
 from __future__ import annotations
 

@@ -224,7 +224,7 @@ def render_tables(report: dict) -> str:
     for met in METRICS:
         tab = report["tables"][met]
         lines.append(f"### {METRIC_LABEL[met]}\n")
-        lines.append("| dataset | " + " | ".join(methods) + " |")
+        lines.append(f"| {report.get('group_by', 'dataset')} | " + " | ".join(methods) + " |")
         lines.append("|---" * (len(methods) + 1) + "|")
         for d in datasets + ["Average"]:
             cells = [_fmt(tab[mth].get(d)) for mth in methods]
@@ -268,7 +268,8 @@ def _plots(out: Path, ann: list[dict], curves: dict, methods: list[str], per_typ
             ax.plot(np.arange(T), gt, "k-", lw=2.2, label="ground truth")
             for mth in methods:
                 f, v = curves[mth][(r["dataset"], r["episode_index"])]
-                ax.plot(f, v, "-", marker="." if len(f) < 40 else None, lw=1.3, color=colors.get(mth), label=mth)
+                ax.plot(f, v, "--" if mth == "linear" else "-", marker="." if len(f) < 40 else None, lw=1.3,
+                        color=colors.get(mth), label=mth)
             ax.set_title(f"{r['dataset']} ep {r['episode_index']} ({ty}, T={T})", fontsize=9)
             ax.set_xlabel("frame")
             ax.set_ylim(-0.05, 1.05)
@@ -286,10 +287,17 @@ def _plots(out: Path, ann: list[dict], curves: dict, methods: list[str], per_typ
 
 def run_bench(values: str | Path | None, annotations: str | Path, out: str | Path | None = None,
               baselines: Iterable[str] = ("linear",), dataset_root=None, segments: str | Path | None = None,
-              plots: bool = True, plots_per_type: int = 3, verbose: bool = True) -> dict:
+              plots: bool = True, plots_per_type: int = 3, verbose: bool = True,
+              group_by: str = "dataset") -> dict:
     """Score predicted values (if given) and baselines on Suboptimal-Value-Bench; returns the report dict
-    and, when ``out`` is set, writes metrics.json, metrics.md, per_trajectory.parquet and plots/*.png."""
+    and, when ``out`` is set, writes metrics.json, metrics.md, per_trajectory.parquet and plots/*.png.
+    ``group_by`` names the annotation column that makes the table rows (default the dataset; e.g.
+    ``family`` for the synthetic task families)."""
     ann, ann_has_ds = load_annotations(annotations)
+    for r in ann:
+        if group_by not in r or r[group_by] is None:
+            raise ValueError(f"annotations have no {group_by!r} for episode {r['episode_index']}")
+        r["_group"] = str(r[group_by])
     baselines = [b for b in (baselines or ()) if b]
     if values is None and not baselines:
         raise ValueError("nothing to score: give values and/or at least one baseline")
@@ -302,14 +310,15 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
     for b in baselines:
         curves[b] = baseline_curves(b, scored, dataset_root)
         methods.append(b)
-    datasets = sorted({r["dataset"] for r in ann})
+    datasets = sorted({r["_group"] for r in ann})
     per_rows = []
     for mth in methods:
         for r in scored:
             f, v = curves[mth][(r["dataset"], r["episode_index"])]
             what = f"{mth}: {r['dataset']} episode {r['episode_index']} ({r['type']})"
             s = score_trajectory(r["type"], r["m"], r["n"], r["T"], v, frames=f, what=what)
-            per_rows.append({"method": mth, "dataset": r["dataset"], "episode_index": r["episode_index"],
+            per_rows.append({"method": mth, "dataset": r["dataset"], "group": r["_group"],
+                             "episode_index": r["episode_index"],
                              "type": r["type"], "m": r["m"], "n": r["n"], "T": r["T"], "metric": s["metric"],
                              "value": None if math.isnan(s["value"]) else s["value"],
                              "frames_used": s["frames_used"], "frames_annotated": s["frames_annotated"]})
@@ -320,7 +329,7 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
             cell = {}
             for d in datasets:
                 vals = [math.nan if x["value"] is None else x["value"] for x in per_rows
-                        if x["method"] == mth and x["dataset"] == d and x["metric"] == met]
+                        if x["method"] == mth and x["group"] == d and x["metric"] == met]
                 if vals:
                     cell[d] = summarize(vals)
             means = [c["mean"] for c in cell.values() if c["mean"] is not None]
@@ -330,7 +339,7 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
     frames = {m: {"used": sum(x["frames_used"] for x in per_rows if x["method"] == m),
                   "annotated": sum(x["frames_annotated"] for x in per_rows if x["method"] == m)} for m in methods}
     report: dict[str, Any] = {
-        "methods": methods, "datasets": datasets, "tables": tables, "frames": frames,
+        "methods": methods, "datasets": datasets, "group_by": group_by, "tables": tables, "frames": frames,
         "trajectories": {ty: sum(1 for r in ann if r["type"] == ty) for ty in sorted({r["type"] for r in ann})},
         "aggregation": "per dataset: mean over trajectories with a defined score; Average: mean of dataset means",
     }
@@ -346,7 +355,8 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
         (out / "metrics.json").write_text(json.dumps({k: v for k, v in report.items() if k != "table_md"}, indent=2))
         (out / "metrics.md").write_text("# Suboptimal-Value-Bench\n\n" + text)
         pt = pa.Table.from_pylist(per_rows, schema=pa.schema([
-            ("method", pa.string()), ("dataset", pa.string()), ("episode_index", pa.int64()), ("type", pa.string()),
+            ("method", pa.string()), ("dataset", pa.string()), ("group", pa.string()), ("episode_index", pa.int64()),
+            ("type", pa.string()),
             ("m", pa.int64()), ("n", pa.int64()), ("T", pa.int64()), ("metric", pa.string()), ("value", pa.float64()),
             ("frames_used", pa.int64()), ("frames_annotated", pa.int64())]))
         pq.write_table(pt, out / "per_trajectory.parquet")

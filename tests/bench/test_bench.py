@@ -137,3 +137,14 @@ def test_segment_detection(synth, tmp_path):
     assert o["detections"] == 8 and o["annotated"] == 8 and o["matched"] == 7
     assert o["precision"] == pytest.approx(7 / 8) and o["recall"] == pytest.approx(7 / 8) and o["mean_iou"] == 1.0
     assert "Segment detection" in rep["table_md"]
+
+
+def test_group_by_family(synth):
+    root, ann = synth
+    rep = run_bench(None, root / "annotations.parquet", None, group_by="family", verbose=False)
+    fams = sorted({a["family"] for a in ann})
+    assert rep["datasets"] == fams and rep["group_by"] == "family"
+    per = rep["tables"]["hesitation_rmse"]["linear"]
+    means = [per[f]["mean"] for f in fams if f in per and per[f]["mean"] is not None]
+    assert per["Average"]["mean"] == pytest.approx(np.mean(means))
+    assert rep["table_md"].splitlines()[2].startswith("| family |")
