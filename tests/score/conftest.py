@@ -75,3 +75,17 @@ def recipe_for(out, ingest, checkpoint, **score) -> dict:
     return rcp.validate({"output": str(out), "sources": [{"name": "synth", "format": "lerobot", "path": "/nonexistent"}],
                          "score": {"checkpoint": str(checkpoint), "ingest": str(ingest), "episodes_per_unit": 2,
                                    "max_actors": 1, **score}})
+
+
+@pytest.fixture(scope="session")
+def scored(tmp_path_factory, ray_local, ingested, checkpoint):
+    out = tmp_path_factory.mktemp("scored")
+    r = recipe_for(out, ingested, checkpoint, samples=2)
+    from curate.stage import RunOptions, run_stage
+    from curate.stages.score import ScoreStage, quality_out_dir as _qdir
+
+    rep = run_stage(ScoreStage(_qdir(r), r), RunOptions(quiet=True))
+    assert rep.exit_code == 0, rep.line()
+    return _qdir(r), r
+
+

@@ -15,18 +15,9 @@ import pytest
 
 from curate.stage import RunOptions, run_stage
 from curate.stages.score import COLUMNS, TABLES, ScoreStage, quality_out_dir, segment_to_source, to_source_frames
-from tests.score.conftest import recipe_for
+from tests.score.conftest import recipe_for  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def scored(tmp_path_factory, ray_local, ingested, checkpoint):
-    out = tmp_path_factory.mktemp("scored")
-    r = recipe_for(out, ingested, checkpoint, samples=2)
-    rep = run_stage(ScoreStage(quality_out_dir(r), r), RunOptions(quiet=True))
-    assert rep.exit_code == 0, rep.line()
-    return quality_out_dir(r), r
 
 
 def _tables(q: Path) -> dict:
