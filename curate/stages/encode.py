@@ -1,0 +1,300 @@
+"""Pre-encoding (the second stage of ``curate ingest``): value windows -> VAE latents in shards.
+
+Input: the ingest folder (catalog ``episodes.parquet`` + frame store). Output folder
+(``<output>/encode``, layout in ``schemas/encode.schema.json``):
+
+* ``vae/config.json`` (+ ``model.safetensors`` for the small random VAE): the exact VAE used;
+* ``text/encoder/config.json`` (+ ``model.safetensors`` for the tiny text encoder);
+* ``text/table.safetensors`` + ``text/tasks.json``: one bf16 embedding per ``task_key``;
+* ``shards/<unit>-<n>.tar``: WebDataset shards of windows (:mod:`curate.shards`), and
+  ``shards/index.json`` (shard names, sample counts) written by finalize;
+* ``encoded.parquet``: per episode, how many windows it gave or why it was skipped;
+* ``errors.parquet``, ``_manifest.json`` (with the encoder hashes), ``_ledger/``.
+
+Units: one per frame-store shard of the selected episodes (catalog ``status == 'ok'`` and
+``pool`` in ``encode.pools``, default ``['train']``), plus one ``text`` unit. Workers load
+the VAE once per Ray actor (``encode.gpus_per_worker`` GPUs each where there are GPUs).
+
+Windows: anchors :func:`curate.value.windows.train_anchors` (``encode.window_stride``), a
+rewinding pattern per window drawn from a generator seeded by (seed, episode_key, anchor),
+values t/(T-1) (successful demonstrations) or the source's progress labels
+(``sources[i].progress_labels``: a parquet ``episode_index, frame_index, progress`` relative to
+the source root, mapped through the frame store's ``source_index``). Episodes with
+``success == False`` and no progress labels are skipped (no trustworthy target).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import atomic
+from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
+
+ENCODE_DEFAULTS: dict[str, Any] = {
+    "enabled": True, "window_stride": 1, "rewind_ratio": 0.5, "plateau_ratio": 0.1,
+    "vae_mode": "window", "latent_dtype": "bfloat16", "shard_max_samples": 1000,
+    "shard_max_mb": 256, "batch_size": 8, "pools": ["train"], "gpus_per_worker": 0.0,
+    "cpus_per_worker": 1.0, "max_workers": None,
+}
+MODEL_ENCODER_DEFAULTS: dict[str, Any] = {"vae": "vae-small", "vae_path": None, "vae_seed": 0,
+                                          "text": "text-tiny", "text_path": None, "text_seed": 0}
+
+
+def encode_config(recipe: dict) -> dict:
+    return {**ENCODE_DEFAULTS, **(recipe.get("encode") or {})}
+
+
+def encoder_config(recipe: dict) -> dict:
+    m = recipe.get("model") or {}
+    return {k: m.get(k, v) for k, v in MODEL_ENCODER_DEFAULTS.items()}
+
+
+def window_pattern_rng(seed: int, episode_key: str, anchor: int) -> np.random.Generator:
+    h = int(hashlib.sha256(episode_key.encode()).hexdigest()[:15], 16)
+    return np.random.default_rng([int(seed), h, int(anchor)])
+
+
+def episode_progress(T: int, success, labels: np.ndarray | None, source_index) -> tuple[np.ndarray | None, str]:
+    """Per resampled frame targets and their origin; (None, reason) when there is none."""
+    if labels is not None:
+        si = np.clip(np.asarray(source_index, np.int64), 0, len(labels) - 1)
+        return np.clip(np.asarray(labels, np.float32)[si], 0.0, 1.0), "progress_labels"
+    if success is False:
+        return None, "unsuccessful episode without progress labels"
+    return (np.arange(T, dtype=np.float32) / max(T - 1, 1)), "time"
+
+
+class EncodeStage(Stage):
+    name = "encode"
+    owned_outputs = ("shards", "vae", "text", "encoded.parquet", "errors.parquet")
+
+    def __init__(self, out_dir, recipe: dict, ingest_dir):
+        super().__init__(out_dir)
+        self.recipe = recipe
+        self.ingest_dir = Path(ingest_dir)
+        self.enc = encode_config(recipe)
+        self.models = encoder_config(recipe)
+        self.seed = int(recipe.get("seed", 0))
+        self.gpus_per_worker = float(self.enc["gpus_per_worker"])
+        self.cpus_per_worker = float(self.enc["cpus_per_worker"])
+        self.max_workers = self.enc["max_workers"]
+        self.labels = {s["name"]: (str(Path(s["path"]) / s["progress_labels"]) if s.get("progress_labels") else None)
+                       for s in recipe["sources"]}
+        self._planned: list[dict] = []
+
+    def config(self) -> dict:
+        enc = {k: v for k, v in self.enc.items() if k not in ("gpus_per_worker", "cpus_per_worker", "max_workers")}
+        return {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
+                "resolution": list(self.recipe.get("resolution", []))}
+
+    # ------------------------------------------------------------------ plan
+    def _save_encoders(self) -> dict:
+        from ..textstore import save_text_encoder, save_vae
+
+        vae_cfg = self.out_dir / "vae" / "config.json"
+        if not vae_cfg.exists():
+            save_vae(self.out_dir / "vae", {"vae": self.models["vae"], "vae_path": self.models["vae_path"]},
+                     self.models["vae_seed"], self.enc["vae_mode"])
+        txt_cfg = self.out_dir / "text" / "encoder" / "config.json"
+        if not txt_cfg.exists():
+            save_text_encoder(self.out_dir / "text" / "encoder", self.models)
+        v = json.loads(vae_cfg.read_text())
+        t = json.loads(txt_cfg.read_text())
+        return {"vae": {"path": "vae", "preset": v["preset"], "sha256": v["weights_sha256"],
+                        "vae_mode": v["vae_mode"]},
+                "text_encoder": {"path": "text/encoder", "preset": t["preset"], "sha256": t["weights_sha256"]}}
+
+    def plan(self) -> Plan:
+        import pyarrow.parquet as pq
+
+        cat_path = self.ingest_dir / "episodes.parquet"
+        if not cat_path.exists():
+            raise StageError(f"{cat_path}: no ingest catalog; run `curate ingest` first")
+        if self.enc["vae_mode"] not in ("window", "episode"):
+            raise StageError(f"encode.vae_mode must be 'window' or 'episode', got {self.enc['vae_mode']!r}")
+        res = self.recipe.get("resolution") or []
+        if any(int(x) % 16 for x in res):
+            raise StageError(f"resolution {res}: the Wan VAE needs multiples of 16")
+        cat = pq.read_table(cat_path).to_pylist()
+        ok = [r for r in cat if r["status"] == "ok"]
+        pools = set(self.enc["pools"])
+        chosen = [r for r in ok if (r["pool"] or "train") in pools]
+        by_shard: dict[str, list[dict]] = {}
+        for r in chosen:
+            by_shard.setdefault(r["frames_shard"], []).append(
+                {k: r[k] for k in ("episode_key", "dataset", "episode_index", "task_key", "n_frames", "success")})
+        units = [Unit(Path(s).stem, {"kind": "episodes", "shard": s, "episodes": eps}, weight=len(eps))
+                 for s, eps in sorted(by_shard.items())]
+        tasks = {r["task_key"]: r["task"] for r in ok}
+        units.append(Unit("text", {"kind": "text", "tasks": dict(sorted(tasks.items()))}, weight=1))
+        self._planned = chosen
+        inputs = {"ingest": str(self.ingest_dir), **self._save_encoders()}
+        man = self.ingest_dir / "_manifest.json"
+        if man.exists():
+            inputs["ingest_config_hash"] = json.loads(man.read_text()).get("config_hash")
+        return Plan(units, [], inputs)
+
+    def make_worker(self) -> Worker:
+        return EncodeWorker(self)
+
+    # ------------------------------------------------------------------ finalize
+    def finalize(self, results: list[UnitResult], errors: list[ErrorRow]) -> dict:
+        import pyarrow as pa
+
+        shards, rows = [], []
+        for r in results:
+            for rec in r.records:
+                if rec.get("kind") == "shard":
+                    shards.append({k: rec[k] for k in ("shard", "samples", "bytes")})
+                elif rec.get("kind") == "episode":
+                    rows.append({k: rec[k] for k in ("episode_key", "dataset", "n_frames", "windows",
+                                                     "label_source", "skipped")})
+        shards.sort(key=lambda s: s["shard"])
+        total = sum(s["samples"] for s in shards)
+        atomic.write_json(self.out_dir / "shards" / "index.json",
+                          {"shards": shards, "samples": total, "config_hash": self.config_hash()})
+        cols = {"episode_key": pa.string(), "dataset": pa.string(), "n_frames": pa.int64(), "windows": pa.int64(),
+                "label_source": pa.string(), "skipped": pa.string()}
+        atomic.write_parquet(self.out_dir / "encoded.parquet",
+                             pa.table({c: pa.array([r[c] for r in rows], t) for c, t in cols.items()}))
+        return {"windows": total, "shards": len(shards), "episodes_encoded": sum(r["windows"] > 0 for r in rows),
+                "episodes_skipped": sum(r["skipped"] is not None for r in rows)}
+
+
+class EncodeWorker(Worker):
+    """Loads the saved VAE once per actor; encodes one frame-store shard per unit."""
+
+    def __init__(self, stage: EncodeStage):
+        import torch
+
+        from ..textstore import load_vae
+
+        self.stage = stage
+        dev = "cuda" if stage.gpus_per_worker > 0 and torch.cuda.is_available() else "cpu"
+        self.device = torch.device(dev)
+        self.vae, self.vae_info = load_vae(stage.out_dir / "vae", device=dev)
+        self._labels: dict[str, dict[int, np.ndarray]] = {}
+
+    def _progress_labels(self, dataset: str) -> dict[int, np.ndarray] | None:
+        path = self.stage.labels.get(dataset)
+        if not path:
+            return None
+        if dataset not in self._labels:
+            import pyarrow.parquet as pq
+
+            t = pq.read_table(path, columns=["episode_index", "frame_index", "progress"]).to_pydict()
+            by: dict[int, dict[int, float]] = {}
+            for e, f, p in zip(t["episode_index"], t["frame_index"], t["progress"]):
+                by.setdefault(int(e), {})[int(f)] = float(p)
+            out = {}
+            for e, d in by.items():
+                arr = np.full(max(d) + 1, np.nan, np.float32)
+                for f, p in d.items():
+                    arr[f] = p
+                # fill any hole with the previous label (labels are per source frame)
+                for i in range(1, len(arr)):
+                    if math.isnan(arr[i]):
+                        arr[i] = arr[i - 1]
+                out[e] = np.nan_to_num(arr, nan=0.0)
+            self._labels[dataset] = out
+        return self._labels[dataset]
+
+    def run(self, unit: Unit) -> UnitResult:
+        if unit.payload["kind"] == "text":
+            return self._run_text(unit)
+        return self._run_episodes(unit)
+
+    def _run_text(self, unit: Unit) -> UnitResult:
+        from ..textstore import load_text_encoder, write_table
+
+        st = self.stage
+        enc, _ = load_text_encoder(st.out_dir / "text" / "encoder", device=str(self.device))
+        tasks = unit.payload["tasks"]
+        keys = list(tasks)
+        embs = {}
+        for s in range(0, len(keys), 32):
+            chunk = keys[s:s + 32]
+            for k, e in zip(chunk, enc.encode([tasks[k] for k in chunk])):
+                embs[k] = e
+        write_table(st.out_dir / "text", embs, tasks)
+        return UnitResult(unit.id, ok=True, items_ok=len(keys), outputs=["text/table.safetensors", "text/tasks.json"])
+
+    def _run_episodes(self, unit: Unit) -> UnitResult:
+        import torch
+
+        from ..framestore import decode_frames, iter_samples
+        from ..shards import BoundedShardWriter, encode_sample, sample_key
+        from ..value.augment import choose_pattern
+        from ..value.encoding import encode_windows, window_clips
+        from ..value.windows import H, train_anchors
+
+        st, enc = self.stage, self.stage.enc
+        wanted = {e["episode_key"]: e for e in unit.payload["episodes"]}
+        result = UnitResult(unit.id, ok=True)
+        dtype = getattr(torch, enc["latent_dtype"])
+        writer = BoundedShardWriter(st.out_dir / "shards", unit.id, enc["shard_max_samples"],
+                                    int(float(enc["shard_max_mb"]) * (1 << 20)))
+        seen = set()
+        try:
+            for s in iter_samples(st.ingest_dir / "frames" / unit.payload["shard"]):
+                key = s["__key__"]
+                if key not in wanted:
+                    continue
+                seen.add(key)
+                ep = wanted[key]
+                try:
+                    meta = json.loads(s["json"])
+                    frames = decode_frames(s["frames.safetensors"])
+                    T = len(frames)
+                    lab = self._progress_labels(ep["dataset"])
+                    labels = None
+                    if lab is not None:
+                        if int(ep["episode_index"]) not in lab:
+                            raise KeyError(f"no progress labels for episode_index {ep['episode_index']}")
+                        labels = lab[int(ep["episode_index"])]
+                    progress, origin = episode_progress(T, ep["success"], labels, meta["source_index"])
+                    row = {"kind": "episode", "episode_key": key, "dataset": ep["dataset"], "n_frames": T,
+                           "windows": 0, "label_source": None if progress is None else origin,
+                           "skipped": None if progress is not None else origin}
+                    if progress is None:
+                        result.records.append(row)
+                        result.items_ok += 1
+                        continue
+                    anchors = train_anchors(T, int(enc["window_stride"]), H)
+                    pats = [choose_pattern(window_pattern_rng(st.seed, key, a), float(enc["rewind_ratio"]),
+                                           float(enc["plateau_ratio"])) for a in anchors]
+                    clips, values = window_clips(T, progress, anchors, pats, H)
+                    cur, fut = encode_windows(self.vae, frames, anchors, pats, enc["vae_mode"],
+                                              batch_size=int(enc["batch_size"]), device=self.device)
+                    for i, (a, p) in enumerate(zip(anchors, pats)):
+                        m = {"episode_key": key, "dataset": ep["dataset"], "anchor": int(a), "T": T,
+                             "values": [float(x) for x in values[i]], "pattern": p,
+                             "clip": [int(x) for x in clips[i]], "task_key": ep["task_key"],
+                             "label_source": origin}
+                        writer.add(sample_key(key, a, p), encode_sample(cur[i], fut[i], m, dtype))
+                    row["windows"] = len(anchors)
+                    result.records.append(row)
+                    result.items_ok += 1
+                except Exception as exc:
+                    result.errors.append(ErrorRow.from_exception(unit.id, st.name, exc, item=key))
+                    result.items_failed += 1
+            for key in sorted(set(wanted) - seen):
+                result.errors.append(ErrorRow(unit.id, st.name, "KeyError", "episode not in the frame store", key))
+                result.items_failed += 1
+            done = writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        for d in done:
+            result.records.append({"kind": "shard", **d})
+            result.outputs.append(f"shards/{d['shard']}")
+        return result
+
+
+def encode_out_dir(recipe: dict) -> Path:
+    return Path(recipe["output"]) / "encode"
