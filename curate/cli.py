@@ -154,14 +154,58 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
               help="Target fps of every source.")
 @click.option("--resolution", nargs=2, type=click.IntRange(16, 4096), default=None, metavar="W H")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
+@click.option("--encode/--no-encode", "encode", default=None,
+              help="Pre-encode value windows + text into training shards after ingesting "
+                   "(default: recipe encode.enabled, true).")
+@click.option("--vae-mode", type=click.Choice(["window", "episode"]), default=None,
+              help="VAE encoding: every window separately (paper) or one causal pass per episode.")
+@click.option("--window-stride", type=click.IntRange(1), default=None, help="Anchor stride (encode.window_stride).")
 @set_option
-def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
-    """Catalog sources, resample to the target fps and store frames (RECIPE: a YAML recipe)."""
+def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mode, window_stride, overrides):
+    """Catalog sources, resample to the target fps, store frames, and pre-encode windows
+    (RECIPE: a YAML recipe)."""
+    from .stages.encode import EncodeStage, encode_out_dir
     from .stages.ingest import IngestStage, ingest_out_dir
 
-    r = load_recipe(recipe, overrides, out=out, sources=sources, fps=fps, resolution=resolution)
+    extra = [f"encode.vae_mode={vae_mode}"] * bool(vae_mode) + [f"encode.window_stride={window_stride}"] * bool(window_stride)
+    r = load_recipe(recipe, list(overrides) + extra, out=out, sources=sources, fps=fps, resolution=resolution)
+    do_encode = r["encode"].get("enabled", True) if encode is None else encode
     start_ray(g)
-    finish(_run(IngestStage(ingest_out_dir(r), r), g))
+    rep = _run(IngestStage(ingest_out_dir(r), r), g)
+    if not do_encode or (rep.stopped_early and g.strict):
+        finish(rep)
+        return
+    click.echo(rep.line(), err=True)
+    rep2 = _run(EncodeStage(encode_out_dir(r), r, ingest_out_dir(r)), g)
+    click.echo(rep2.line(), err=True)
+    code = max(rep.exit_code, rep2.exit_code)
+    if code:
+        sys.exit(code)
+
+
+@command("train")
+@recipe_argument
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
+@click.option("--steps", type=click.IntRange(1), default=None, help="Optimizer steps (train.steps).")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="Data-parallel Ray Train workers (train.workers; 1 = a single process).")
+@click.option("--batch-size", type=click.IntRange(1), default=None, help="Per-worker micro batch (train.batch_size).")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Peak learning rate (train.lr).")
+@set_option
+def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides):
+    """Train the WVM on the shards written by `curate ingest` (resumes from the last checkpoint)."""
+    from .stages.train import run_train, train_out_dir
+
+    extra = [f"train.{k}={v}" for k, v in (("steps", steps), ("workers", workers), ("batch_size", batch_size),
+                                            ("lr", lr)) if v is not None]
+    if recipe is None:
+        raise RecipeError("train needs a recipe file")
+    r = load_recipe(recipe, list(overrides) + extra, out=out)
+    if int(r["train"].get("workers", 1)) > 1:
+        start_ray(g)
+    summary = run_train(r, overwrite=g.overwrite, quiet=g.verbosity < 0)
+    click.echo(f"train: {summary.get('steps')} steps, final loss {summary.get('final_loss')}, "
+               f"curves {train_out_dir(r) / 'log.jsonl'}, plot {summary.get('plot')}", err=True)
 
 
 def _run(stage, g: Globals) -> StageReport:

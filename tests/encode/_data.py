@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from tests.helpers import make_ingested
 
@@ -33,10 +32,17 @@ def tiny_recipe(out, **encode) -> dict:
     return rcp.validate(r)
 
 
-@pytest.fixture(scope="session")
-def ingested(tmp_path_factory):
-    root = tmp_path_factory.mktemp("enc")
+def make_tiny_ingest(root):
     eps = [{"frames": smooth_episode(T, i), "task": TASKS[i % 2]} for i, T in enumerate([9, 14, 3, 12])]
     eps[3]["pool"] = "eval"
     make_ingested(root / "ingest", eps, per_shard=2)
     return root
+
+
+def encode_tiny(root, **encode):
+    from curate.stage import run_stage
+    from curate.stages.encode import EncodeStage
+
+    r = tiny_recipe(root, **encode)
+    rep = run_stage(EncodeStage(root / "encode", r, root / "ingest"))
+    return r, rep

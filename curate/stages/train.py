@@ -1,0 +1,563 @@
+"""``curate train``: flow-matching training of the WVM on pre-encoded shards.
+
+Output folder (``<output>/train``, layout in ``schemas/train.schema.json``):
+
+* ``encoders/`` — copies of ``<encode>/vae``, ``<encode>/text/encoder`` and the text table
+  (``text/``), so a checkpoint is scored with exactly the encoders that made its data;
+* ``checkpoints/step_<N>/`` — ``model.safetensors`` + ``config.json`` (``load_wvm``-loadable),
+  ``optimizer.safetensors`` (AdamW state tensors ``<param index>.<name>``), ``rng.safetensors``
+  (torch CPU/CUDA generator states), ``trainer.json`` (step, data position, lr, numpy RNG,
+  config hash, encoder paths/hashes). No pickle anywhere. Written atomically;
+  ``latest.json`` names the newest complete one; ``train.keep_checkpoints`` are kept.
+* ``final/`` — the last model (``model.safetensors`` + ``config.json`` + ``curate.json``);
+* ``log.jsonl`` / ``log.csv`` — one row per optimizer step (loss, value_loss, video_loss,
+  lr, grad_norm, samples, steps/s); ``loss.png``; ``val.jsonl`` — validation results;
+* ``_manifest.json`` — stage, config hash, inputs, counts, timings.
+
+Optimisation (paper Appendix A): AdamW β (0.9, 0.95), weight decay 0, peak lr
+``train.lr`` (1e-4), linear warm-up ``train.warmup_steps`` (500), cosine to
+``train.min_lr_ratio`` (0.1) × peak at ``train.steps``, grad-norm clip 1.0, bf16 autocast
+on GPU, gradient accumulation: global batch = ``batch_size × grad_accum × workers``.
+
+Determinism: the data order is a function of (seed, epoch) (shard order and a shuffle
+buffer, both seeded), the flow-matching noise of step s on rank r comes from a generator
+seeded by (seed, r, s), and a checkpoint stores the model, optimizer, step and data
+position — so a run killed at any moment and resumed from its last checkpoint logs the
+same losses as an uninterrupted one (same seed, same machine, CPU).
+
+Data parallel: ``train.workers > 1`` runs the same loop in ``ray.train.torch.TorchTrainer``
+workers (gloo on CPU, NCCL on GPU); each rank reads every ``world``-th sample of the same
+global stream and gradients are all-reduced (averaged) before each optimizer step; rank 0
+logs and checkpoints into the output folder (which must be shared storage on a
+multi-node cluster). Paper size needs FSDP + activation checkpointing
+(``model.grad_checkpointing``) on top of this loop: not implemented here (see README).
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .. import atomic
+from ..stage import StageError
+
+log = logging.getLogger(__name__)
+
+TRAIN_DEFAULTS = {
+    "steps": 1000, "batch_size": 32, "grad_accum": 1, "lr": 1e-4, "warmup_steps": 500,
+    "min_lr_ratio": 0.1, "betas": [0.9, 0.95], "weight_decay": 0.0, "grad_clip": 1.0,
+    "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
+    "workers": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
+    "val_max_episodes": 16, "bf16": None,
+}
+MODEL_DEFAULTS = {
+    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "video_init": None,
+    "freeze_video": False, "wan_dir": None, "tau_sampling": "uniform", "grad_checkpointing": False,
+    "attn_impl": "split",
+}
+
+
+def train_config(recipe: dict) -> dict:
+    return {**TRAIN_DEFAULTS, **(recipe.get("train") or {})}
+
+
+def model_config(recipe: dict) -> dict:
+    m = recipe.get("model") or {}
+    return {k: m.get(k, v) for k, v in MODEL_DEFAULTS.items()}
+
+
+def lr_at(step: int, peak: float, warmup: int, total: int, min_ratio: float) -> float:
+    """lr of optimizer step ``step`` (0-based): linear warm-up, then cosine to min_ratio*peak."""
+    if warmup > 0 and step < warmup:
+        return peak * (step + 1) / warmup
+    span = max(total - warmup, 1)
+    p = min(max(step - warmup, 0) / span, 1.0)
+    return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def build_model_config(recipe: dict, text_dim: int | None = None, device_type: str = "cpu"):
+    from ..models.configs import get_wvm_config
+
+    m, t = model_config(recipe), train_config(recipe)
+    video_init = m["video_init"] or ("wan" if m["wan_dir"] else "scratch")
+    bf16 = (device_type == "cuda") if t["bf16"] is None else bool(t["bf16"])
+    cfg = get_wvm_config(m["preset"], head=m["head"], lam=float(m["lam"]), prefix_p=float(m["prefix_p"]),
+                         video_init=video_init, freeze_video=bool(m["freeze_video"]),
+                         tau_sampling=m["tau_sampling"], grad_checkpointing=bool(m["grad_checkpointing"]),
+                         attn_impl=m["attn_impl"], bf16=bf16)
+    if text_dim is not None and cfg.video.text_dim != text_dim:
+        raise StageError(f"model {m['preset']}: text_dim {cfg.video.text_dim} != text encoder width {text_dim}")
+    return cfg
+
+
+# ----------------------------------------------------------------------------- data
+class ShardStream:
+    """Endless, seeded, shuffled stream of decoded samples over a list of shards.
+
+    Epoch e: shards in the order ``rng(seed, e).permutation``, samples through a shuffle
+    buffer seeded by (seed, e). ``position`` = (epoch, global samples consumed in the epoch);
+    rank r of ``world`` yields the global samples with index % world == r.
+    """
+
+    def __init__(self, shards: list[Path], seed: int, buffer: int = 2048, rank: int = 0, world: int = 1):
+        if not shards:
+            raise StageError("no training shards (did `curate ingest` encode any window?)")
+        self.shards, self.seed, self.buffer, self.rank, self.world = list(shards), int(seed), int(buffer), rank, world
+
+    def _epoch(self, epoch: int) -> Iterator[dict]:
+        from ..framestore import iter_samples
+
+        rng = np.random.default_rng([self.seed, epoch, 1])
+        order = rng.permutation(len(self.shards))
+        buf: list = []
+        for i in order:
+            for s in iter_samples(self.shards[i]):
+                if len(buf) < self.buffer:
+                    buf.append(s)
+                    continue
+                j = int(rng.integers(len(buf)))
+                yield buf[j]
+                buf[j] = s
+        for j in rng.permutation(len(buf)):
+            yield buf[j]
+
+    def iterate(self, epoch: int = 0, pos: int = 0) -> Iterator[tuple[dict, int, int]]:
+        """Yields (raw sample, epoch, position after it) from (epoch, pos) on, forever."""
+        from ..shards import decode_sample
+
+        while True:
+            k = 0
+            n_epoch = 0
+            for s in self._epoch(epoch):
+                n_epoch += 1
+                k += 1
+                if k <= pos:
+                    continue
+                if (k - 1) % self.world == self.rank:
+                    yield decode_sample(s), epoch, k
+            if n_epoch == 0:
+                raise StageError("training shards hold no samples")
+            epoch, pos = epoch + 1, 0
+
+
+def collate(samples: list[dict], text_table: dict, text_len: int) -> dict:
+    import torch
+
+    from ..models.text import pad_embeddings
+
+    embs = [text_table[s["meta"]["task_key"]] for s in samples]
+    text, lens = pad_embeddings(embs, text_len)
+    return {"cur": torch.stack([s["cur"] for s in samples]), "fut": torch.stack([s["fut"] for s in samples]),
+            "values": torch.stack([s["values"] for s in samples]), "text": text, "text_lens": lens}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def _optimizer_tensors(opt) -> tuple[dict, dict]:
+    import torch
+
+    sd = opt.state_dict()
+    tensors, scalars = {}, {"param_groups": sd["param_groups"], "scalars": {}}
+    for idx, st in sd["state"].items():
+        for name, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"{idx}.{name}"] = v.detach().cpu().contiguous()
+            else:
+                scalars["scalars"][f"{idx}.{name}"] = v
+    return tensors, scalars
+
+
+def _load_optimizer(opt, tensors: dict, scalars: dict) -> None:
+    state: dict = {}
+    for k, v in tensors.items():
+        idx, name = k.split(".", 1)
+        state.setdefault(int(idx), {})[name] = v
+    for k, v in scalars["scalars"].items():
+        idx, name = k.split(".", 1)
+        state.setdefault(int(idx), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": scalars["param_groups"]})
+
+
+def save_checkpoint(out: Path, model, opt, trainer_state: dict, keep: int, curate_meta: dict) -> Path:
+    import torch
+    from safetensors.torch import save_file
+
+    from ..models.checkpoint import save_wvm
+
+    ck_dir = out / "checkpoints"
+    final = ck_dir / f"step_{trainer_state['step']:07d}"
+    with atomic.atomic_path(final) as tmp:
+        save_wvm(model, tmp, metadata=curate_meta)
+        ten, sc = _optimizer_tensors(opt)
+        save_file(ten, str(tmp / "optimizer.safetensors"))
+        rng = {"torch_cpu": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng["torch_cuda"] = torch.cuda.get_rng_state()
+        save_file(rng, str(tmp / "rng.safetensors"))
+        (tmp / "trainer.json").write_text(json.dumps({**trainer_state, "optimizer": sc}, indent=2, default=float))
+        (tmp / "curate.json").write_text(json.dumps(curate_meta, indent=2))
+    atomic.write_json(out / "latest.json", {"step": trainer_state["step"], "path": f"checkpoints/{final.name}"})
+    steps = sorted(ck_dir.glob("step_*"))
+    for old in steps[:-max(int(keep), 1)]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_latest(out: Path):
+    p = out / "latest.json"
+    if not p.exists():
+        return None
+    ref = json.loads(p.read_text())
+    d = out / ref["path"]
+    return d if (d / "trainer.json").exists() else None
+
+
+# ----------------------------------------------------------------------------- logs
+def write_csv_and_plot(out: Path) -> Path | None:
+    rows = read_log(out / "log.jsonl")
+    if not rows:
+        return None
+    keys = list(rows[0])
+    with atomic.atomic_path(out / "log.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except Exception:  # pragma: no cover
+        return None
+    st = np.array([r["step"] for r in rows])
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for k in ("loss", "value_loss", "video_loss"):
+        y = np.array([r[k] for r in rows], float)
+        if np.all(y == 0):
+            continue
+        ax[0].plot(st, y, alpha=0.3, lw=0.8)
+        w = max(1, len(y) // 50)
+        sm = np.convolve(y, np.ones(w) / w, mode="valid")
+        ax[0].plot(st[w - 1:], sm, label=k)
+    ax[0].set_yscale("log")
+    ax[0].set_xlabel("step")
+    ax[0].legend()
+    ax[0].set_title("training loss")
+    ax[1].plot(st, [r["lr"] for r in rows])
+    ax[1].set_title("learning rate")
+    ax[1].set_xlabel("step")
+    fig.tight_layout()
+    with atomic.atomic_path(out / "loss.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    return out / "loss.png"
+
+
+def read_log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # a torn last line after a kill
+            break
+    return rows
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    rows = [r for r in read_log(path) if r["step"] < step]
+    atomic.write_bytes(path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+
+
+# ----------------------------------------------------------------------------- the run
+def train_out_dir(recipe: dict) -> Path:
+    return Path(recipe["output"]) / "train"
+
+
+def _encode_dir(recipe: dict) -> Path:
+    t = recipe.get("train") or {}
+    return Path(t["encode_dir"]) if t.get("encode_dir") else Path(recipe["output"]) / "encode"
+
+
+def train_config_hash(recipe: dict) -> str:
+    t = {k: v for k, v in train_config(recipe).items()
+         if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "val_every",
+                      "val_episodes", "val_max_episodes", "use_gpu")}
+    enc = _encode_dir(recipe)
+    man = enc / "_manifest.json"
+    blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
+            "encode_config_hash": json.loads(man.read_text()).get("config_hash") if man.exists() else None}
+    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _copy_encoders(enc_dir: Path, out: Path) -> dict:
+    """Copy the encoders (configs, small weights) and text table next to the checkpoints."""
+    from ..textstore import file_sha256
+
+    dst = out / "encoders"
+    if not (dst / "vae" / "config.json").exists():
+        with atomic.atomic_path(dst) as tmp:
+            shutil.copytree(enc_dir / "vae", tmp / "vae")
+            shutil.copytree(enc_dir / "text" / "encoder", tmp / "text_encoder")
+            (tmp / "text").mkdir()
+            shutil.copy2(enc_dir / "text" / "table.safetensors", tmp / "text" / "table.safetensors")
+            shutil.copy2(enc_dir / "text" / "tasks.json", tmp / "text" / "tasks.json")
+    vae = json.loads((dst / "vae" / "config.json").read_text())
+    txt = json.loads((dst / "text_encoder" / "config.json").read_text())
+    return {"encode_dir": str(enc_dir.resolve()), "vae": "encoders/vae", "vae_sha256": vae["weights_sha256"],
+            "vae_mode": vae["vae_mode"], "text_encoder": "encoders/text_encoder",
+            "text_encoder_sha256": txt["weights_sha256"], "text_table": "encoders/text/table.safetensors",
+            "text_table_sha256": file_sha256(dst / "text" / "table.safetensors")}
+
+
+def _maybe_self_kill(step: int) -> None:
+    """Test hook: ``CURATE_TRAIN_KILL_AT_STEP=N`` SIGKILLs this process right after step N is
+    logged (before any checkpoint of that step) — a kill at an arbitrary moment."""
+    v = os.environ.get("CURATE_TRAIN_KILL_AT_STEP")
+    if v and int(v) == step:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, rank: int = 0, world: int = 1,
+                 out_dir: Path | None = None) -> dict:
+    """The training loop (single process, or one rank of a Ray Train group). Returns a summary."""
+    import torch
+
+    from ..models.checkpoint import build_wvm, load_wvm
+    from ..shards import shard_paths
+    from ..textstore import read_table
+
+    t_cfg, m_cfg = train_config(recipe), model_config(recipe)
+    out = Path(out_dir) if out_dir else train_out_dir(recipe)
+    enc_dir = _encode_dir(recipe)
+    seed = int(recipe.get("seed", 0))
+    chash = train_config_hash(recipe)
+    if t_cfg["threads"]:
+        torch.set_num_threads(int(t_cfg["threads"]))
+    dist = None
+    if world > 1:
+        import torch.distributed as dist  # the group is set up by Ray Train
+    use_gpu = torch.cuda.is_available() if t_cfg["use_gpu"] is None else bool(t_cfg["use_gpu"])
+    device = torch.device("cuda", torch.cuda.current_device()) if use_gpu else torch.device("cpu")
+    if not (enc_dir / "shards" / "index.json").exists():
+        raise StageError(f"{enc_dir}: no encoded shards; run `curate ingest` (with encoding) first")
+
+    # --- output folder, resume
+    man_path = out / "_manifest.json"
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            for p in ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", "loss.png", "val.jsonl",
+                      "encoders", "_manifest.json"):
+                q = out / p
+                shutil.rmtree(q) if q.is_dir() else (q.unlink() if q.exists() else None)
+        elif man_path.exists():
+            old = json.loads(man_path.read_text())
+            if old.get("config_hash") != chash:
+                raise StageError(f"{out} holds training output of another configuration (config hash "
+                                 f"{old.get('config_hash')} != {chash}); pass --overwrite or choose another output")
+        meta = _copy_encoders(enc_dir, out)
+    if dist is not None:
+        dist.barrier()
+        if rank != 0:
+            meta = _copy_encoders(enc_dir, out)
+
+    table = read_table(out / "encoders" / "text")
+    text_dim = next(iter(table.values())).shape[-1]
+    cfg = build_model_config(recipe, text_dim, device.type)
+    torch.manual_seed(seed)
+    model = build_wvm(cfg, wan_dir=m_cfg["wan_dir"], device=device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
+                            weight_decay=float(t_cfg["weight_decay"]))
+    step, epoch, pos = 0, 0, 0
+    ck = load_latest(out)
+    if ck is not None:
+        st = json.loads((ck / "trainer.json").read_text())
+        if st.get("config_hash") != chash:
+            raise StageError(f"{ck}: checkpoint of another configuration; pass --overwrite")
+        loaded = load_wvm(ck, device=device)
+        model.load_state_dict(loaded.state_dict())
+        del loaded
+        from safetensors.torch import load_file
+
+        _load_optimizer(opt, load_file(str(ck / "optimizer.safetensors")), st["optimizer"])
+        rng = load_file(str(ck / "rng.safetensors"))
+        torch.set_rng_state(rng["torch_cpu"])
+        step, epoch, pos = int(st["step"]), int(st["epoch"]), int(st["pos"])
+        if rank == 0:
+            log.info("resuming from %s (step %d)", ck, step)
+    if rank == 0:
+        _truncate_log(out / "log.jsonl", step)
+        manifest = {"stage": "train", "config_hash": chash, "status": "running", "inputs": meta,
+                    "config": {"train": t_cfg, "model": m_cfg, "wvm_config": cfg.to_dict(), "world": world},
+                    "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resumed_from_step": step}
+        atomic.write_json(man_path, manifest)
+    if dist is not None:
+        for p in model.parameters():  # identical start on every rank
+            dist.broadcast(p.data, 0)
+
+    stream = ShardStream(shard_paths(enc_dir), seed, int(t_cfg["shuffle_buffer"]), rank, world)
+    it = stream.iterate(epoch, pos)
+    B, accum, total = int(t_cfg["batch_size"]), int(t_cfg["grad_accum"]), int(t_cfg["steps"])
+    text_len = cfg.video.text_len
+    gen = torch.Generator(device=device)
+    bar = None
+    if rank == 0 and not quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True)
+    t0, last_print, step0 = time.monotonic(), 0.0, step
+    flog = open(out / "log.jsonl", "a") if rank == 0 else None
+    model.train()
+    try:
+        while step < total:
+            lr = lr_at(step, float(t_cfg["lr"]), int(t_cfg["warmup_steps"]), total, float(t_cfg["min_lr_ratio"]))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            gen.manual_seed(int.from_bytes(hashlib.sha256(f"{seed}:{rank}:{step}".encode()).digest()[:7], "big"))
+            sums = {"loss": 0.0, "value_loss": 0.0, "video_loss": 0.0}
+            for _ in range(accum):
+                samples = []
+                for _ in range(B):
+                    s, epoch, pos = next(it)
+                    samples.append(s)
+                batch = {k: v.to(device) for k, v in collate(samples, table, text_len).items()}
+                outd = model.training_loss(batch, generator=gen)
+                (outd["loss"] / accum).backward()
+                for k in sums:
+                    sums[k] += float(outd[k].detach()) / accum
+            if dist is not None:
+                for p in params:
+                    if p.grad is None:
+                        p.grad = torch.zeros_like(p)
+                    dist.all_reduce(p.grad)
+                    p.grad /= world
+                t = torch.tensor([sums["loss"], sums["value_loss"], sums["video_loss"]], dtype=torch.float64)
+                dist.all_reduce(t)
+                sums = dict(zip(sums, (t / world).tolist()))
+            gn = torch.nn.utils.clip_grad_norm_(params, float(t_cfg["grad_clip"]))
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            step += 1
+            pos = pos + (world - 1 - (pos - 1) % world if world > 1 else 0)  # global position after the step
+            if rank == 0:
+                el = time.monotonic() - t0
+                row = {"step": step, **sums, "lr": lr, "grad_norm": float(gn),
+                       "samples": step * B * accum * world, "epoch": epoch, "elapsed_s": round(el, 3),
+                       "steps_per_s": round((step - step0) / max(el, 1e-9), 4)}
+                flog.write(json.dumps(row) + "\n")
+                flog.flush()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{sums['loss']:.4f}")
+                elif not quiet and (time.monotonic() - last_print > 10 or step == total):
+                    last_print = time.monotonic()
+                    print(f"[train] step {step}/{total} loss {sums['loss']:.4f} "
+                          f"(value {sums['value_loss']:.4f}) {row['steps_per_s']:.2f} steps/s",
+                          file=sys.stderr, flush=True)
+                _maybe_self_kill(step)
+            ck_every = int(t_cfg["checkpoint_every"])
+            if (ck_every and step % ck_every == 0) or step == total:
+                if rank == 0:
+                    state = {"step": step, "epoch": epoch, "pos": pos, "lr": lr, "config_hash": chash,
+                             "world": world, "batch_size": B, "grad_accum": accum}
+                    save_checkpoint(out, model, opt, state, int(t_cfg["keep_checkpoints"]), meta)
+                if dist is not None:
+                    dist.barrier()
+            v_every = int(t_cfg["val_every"] or 0)
+            if rank == 0 and v_every and (step % v_every == 0 or step == total):
+                validate(recipe, model, out, step)
+    finally:
+        if bar is not None:
+            bar.close()
+        if flog is not None:
+            flog.close()
+    summary = {"steps": step, "seconds": time.monotonic() - t0}
+    if rank == 0:
+        from ..models.checkpoint import save_wvm
+
+        with atomic.atomic_path(out / "final") as tmp:
+            save_wvm(model, tmp, metadata=meta)
+            (tmp / "curate.json").write_text(json.dumps({**meta, "step": step, "config_hash": chash,
+                                                         "encoders_dir": "../encoders"}, indent=2))
+        plot = write_csv_and_plot(out)
+        rows = read_log(out / "log.jsonl")
+        summary.update(final_loss=rows[-1]["loss"] if rows else None, plot=str(plot) if plot else None)
+        manifest = json.loads(man_path.read_text())
+        manifest.update(status="done", finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                        counts={"steps": step, "log_rows": len(rows)}, summary=summary)
+        atomic.write_json(man_path, manifest)
+    return summary
+
+
+# ----------------------------------------------------------------------------- validation
+def validate(recipe: dict, model, out: Path, step: int) -> dict | None:
+    """Score held-out episodes with ``curate.value.inference`` (the code ``curate score``
+    uses) and, where annotations exist, the bench metrics; append to ``val.jsonl``."""
+    try:
+        from ..value import inference  # noqa: F401  (branch `score`)
+    except ImportError:
+        log.warning("validation skipped: curate.value.inference is not available in this build")
+        return None
+    from .train_val import run_validation
+
+    res = run_validation(recipe, model, out, step)
+    if res is not None:
+        with open(out / "val.jsonl", "a") as f:
+            f.write(json.dumps(res, default=float) + "\n")
+    return res
+
+
+# ----------------------------------------------------------------------------- Ray Train
+def _ray_loop(config: dict) -> None:
+    import ray.train
+
+    ctx = ray.train.get_context()
+    run_training(config["recipe"], overwrite=False, quiet=config["quiet"], rank=ctx.get_world_rank(),
+                 world=ctx.get_world_size(), out_dir=Path(config["out_dir"]))
+
+
+def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
+    """Entry point of ``curate train``: one process, or ``train.workers`` Ray Train workers."""
+    t = train_config(recipe)
+    out = train_out_dir(recipe)
+    workers = int(t["workers"])
+    if workers <= 1:
+        return run_training(recipe, overwrite=overwrite, quiet=quiet)
+    import torch
+    from ray.train import RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    if overwrite:  # clear once, on the driver, before the workers start
+        for p in ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", "loss.png", "val.jsonl",
+                  "encoders", "_manifest.json"):
+            q = out / p
+            shutil.rmtree(q) if q.is_dir() else (q.unlink() if q.exists() else None)
+    else:
+        man = out / "_manifest.json"
+        chash = train_config_hash(recipe)
+        if man.exists() and json.loads(man.read_text()).get("config_hash") != chash:
+            raise StageError(f"{out} holds training output of another configuration; pass --overwrite")
+    use_gpu = torch.cuda.is_available() if t["use_gpu"] is None else bool(t["use_gpu"])
+    out.mkdir(parents=True, exist_ok=True)
+    trainer = TorchTrainer(
+        _ray_loop, train_loop_config={"recipe": recipe, "out_dir": str(out.resolve()), "quiet": quiet},
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu,
+                                     resources_per_worker={"CPU": float(t.get("cpus_per_worker", 1))}),
+        run_config=RunConfig(name="curate-train", storage_path=str((out / "_ray").resolve())))
+    trainer.fit()
+    rows = read_log(out / "log.jsonl")
+    return {"steps": rows[-1]["step"] if rows else 0, "final_loss": rows[-1]["loss"] if rows else None,
+            "plot": str(out / "loss.png")}
