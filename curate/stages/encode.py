@@ -20,7 +20,9 @@ rewinding pattern per window drawn from a generator seeded by (seed, episode_key
 values t/(T-1) (successful demonstrations) or the source's progress labels
 (``sources[i].progress_labels``: a parquet ``episode_index, frame_index, progress`` relative to
 the source root, mapped through the frame store's ``source_index``). Episodes with
-``success == False`` and no progress labels are skipped (no trustworthy target).
+``success == False`` and no progress labels are skipped (no trustworthy target); an episode
+the labels file does not cover falls back to that default rule (``encoded.parquet`` records
+each episode's ``label_source``).
 """
 from __future__ import annotations
 
@@ -252,11 +254,8 @@ class EncodeWorker(Worker):
                     frames = decode_frames(s["frames.safetensors"])
                     T = len(frames)
                     lab = self._progress_labels(ep["dataset"])
-                    labels = None
-                    if lab is not None:
-                        if int(ep["episode_index"]) not in lab:
-                            raise KeyError(f"no progress labels for episode_index {ep['episode_index']}")
-                        labels = lab[int(ep["episode_index"])]
+                    # an episode the labels file does not cover falls back to the default rule
+                    labels = None if lab is None else lab.get(int(ep["episode_index"]))
                     progress, origin = episode_progress(T, ep["success"], labels, meta["source_index"])
                     row = {"kind": "episode", "episode_key": key, "dataset": ep["dataset"], "n_frames": T,
                            "windows": 0, "label_source": None if progress is None else origin,
