@@ -276,7 +276,7 @@ def read_log(path: Path) -> list[dict]:
 
 
 def _truncate_log(path: Path, step: int) -> None:
-    rows = [r for r in read_log(path) if r["step"] < step]
+    rows = [r for r in read_log(path) if r["step"] <= step]
     atomic.write_bytes(path, "".join(json.dumps(r) + "\n" for r in rows).encode())
 
 

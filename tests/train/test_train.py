@@ -1,0 +1,133 @@
+"""curate train on tiny shards: schedule, data stream, SIGKILL + resume, ablations, Ray Train."""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from curate.shards import shard_paths
+from curate.stages.train import ShardStream, lr_at, read_log, run_train, run_training
+from tests.encode._data import encode_tiny, make_tiny_ingest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory, ray_local):
+    root = make_tiny_ingest(tmp_path_factory.mktemp("train"))
+    r, rep = encode_tiny(root)
+    assert rep.exit_code == 0
+    return root, r
+
+
+def _recipe(encoded, out: Path, **train) -> dict:
+    root, r = encoded
+    r = copy.deepcopy(r)
+    r["output"] = str(out)
+    r["train"] = {"encode_dir": str(root / "encode"), "steps": 8, "batch_size": 4, "warmup_steps": 3,
+                  "checkpoint_every": 3, "threads": 1, "shuffle_buffer": 8, "lr": 1e-3, **train}
+    return r
+
+
+def test_lr_schedule():
+    lrs = [lr_at(s, 1e-4, 500, 3000, 0.1) for s in range(3000)]
+    assert lrs[0] == pytest.approx(2e-7) and lrs[499] == pytest.approx(1e-4)
+    assert max(lrs) == pytest.approx(1e-4) and lrs[-1] == pytest.approx(1e-5, rel=1e-3)
+    assert all(a >= b for a, b in zip(lrs[500:], lrs[501:]))
+
+
+def test_stream_deterministic_and_resumable(encoded):
+    root, _ = encoded
+    shards = shard_paths(root / "encode")
+    a = [s["meta"]["anchor"] for s, _, _ in (x for _, x in zip(range(30), ShardStream(shards, 0, 4).iterate()))]
+    b = [s["meta"]["anchor"] for s, _, _ in (x for _, x in zip(range(30), ShardStream(shards, 0, 4).iterate()))]
+    c = [s["meta"]["anchor"] for s, _, _ in (x for _, x in zip(range(30), ShardStream(shards, 1, 4).iterate()))]
+    assert a == b and a != c
+    full = [(s["meta"]["episode_key"], s["meta"]["anchor"], e, p) for (s, e, p), _ in
+            zip(ShardStream(shards, 0, 4).iterate(), range(30))]
+    e, p = full[11][2], full[11][3]
+    cont = [(s["meta"]["episode_key"], s["meta"]["anchor"], e2, p2) for (s, e2, p2), _ in
+            zip(ShardStream(shards, 0, 4).iterate(e, p), range(18))]
+    assert cont == full[12:]
+    n = sum(1 for x in full if x[2] == 0)  # samples per epoch
+    r0 = [x for (x, _, _), _ in zip(ShardStream(shards, 0, 4, 0, 2).iterate(), range((n + 1) // 2))]
+    r1 = [x for (x, _, _), _ in zip(ShardStream(shards, 0, 4, 1, 2).iterate(), range(n // 2))]
+    ep0 = sorted((s["meta"]["episode_key"], s["meta"]["anchor"]) for s in r0 + r1)
+    assert ep0 == sorted((k, a) for k, a, e, _ in full if e == 0)
+
+
+def test_sigkill_and_resume_continue_the_same_loss_trajectory(encoded, tmp_path):
+    ref = run_training(_recipe(encoded, tmp_path / "ref"), quiet=True)
+    assert ref["steps"] == 8
+    want = read_log(tmp_path / "ref" / "train" / "log.jsonl")
+    r = _recipe(encoded, tmp_path / "killed")
+    rp = tmp_path / "recipe.yaml"
+    rp.write_text(yaml.safe_dump(r))
+    env = dict(os.environ, CURATE_TRAIN_KILL_AT_STEP="5", PYTHONPATH=str(REPO))
+    p = subprocess.run([sys.executable, "-m", "curate.cli", "train", str(rp), "-q"], env=env, cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == -9, p.stderr[-2000:]
+    out = tmp_path / "killed" / "train"
+    assert [x["step"] for x in read_log(out / "log.jsonl")] == [1, 2, 3, 4, 5]
+    assert json.loads((out / "latest.json").read_text())["step"] == 3
+    env.pop("CURATE_TRAIN_KILL_AT_STEP")
+    p = subprocess.run([sys.executable, "-m", "curate.cli", "train", str(rp), "-q"], env=env, cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = read_log(out / "log.jsonl")
+    assert [x["step"] for x in got] == list(range(1, 9))
+    for k in ("loss", "value_loss", "video_loss", "grad_norm", "lr"):
+        assert np.allclose([x[k] for x in got], [x[k] for x in want], rtol=1e-5, atol=1e-7), k
+    # checkpoints: safetensors + json only; the final model loads
+    from curate.models.checkpoint import load_wvm
+
+    ck = out / json.loads((out / "latest.json").read_text())["path"]
+    assert {f.name for f in ck.iterdir()} == {"model.safetensors", "config.json", "optimizer.safetensors",
+                                             "rng.safetensors", "trainer.json", "curate.json"}
+    assert len(list((out / "checkpoints").glob("step_*"))) == 2  # keep_checkpoints
+    m = load_wvm(out / "final")
+    meta = json.loads((out / "final" / "curate.json").read_text())
+    assert (out / meta["vae"] / "config.json").exists() and (out / meta["text_table"]).exists()
+    assert (out / "loss.png").stat().st_size > 1000 and (out / "log.csv").exists()
+    assert sum(p.numel() for p in m.parameters()) > 0
+
+
+def test_ablation_switches(encoded, tmp_path):
+    base = dict(steps=2, checkpoint_every=0)
+    r = _recipe(encoded, tmp_path / "lam0", **base)
+    r["model"] = {**r["model"], "lam": 0.0, "prefix_p": 1.0}
+    run_training(r, quiet=True)
+    assert all(x["video_loss"] == 0 for x in read_log(tmp_path / "lam0" / "train" / "log.jsonl"))
+    r = _recipe(encoded, tmp_path / "hl", **base)
+    r["model"] = {**r["model"], "head": "hlgauss", "prefix_p": 0.0}
+    run_training(r, quiet=True)
+    assert np.isfinite(read_log(tmp_path / "hl" / "train" / "log.jsonl")[-1]["loss"])
+    r = _recipe(encoded, tmp_path / "frozen", **base)
+    r["model"] = {**r["model"], "freeze_video": True}
+    run_training(r, quiet=True)
+    from curate.models.checkpoint import build_wvm, load_wvm
+    from curate.stages.train import build_model_config
+
+    torch.manual_seed(0)
+    init = build_wvm(build_model_config(r, 64))
+    trained = load_wvm(tmp_path / "frozen" / "train" / "final")
+    for (k, a), b in zip(init.video.state_dict().items(), trained.video.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert not all(torch.equal(a, b) for a, b in zip(init.value.state_dict().values(),
+                                                     trained.value.state_dict().values()))
+
+
+def test_ray_train_two_workers(encoded, tmp_path, ray_local):
+    r = _recipe(encoded, tmp_path / "dp", steps=2, checkpoint_every=2, workers=2)
+    s = run_train(r, quiet=True)
+    rows = read_log(tmp_path / "dp" / "train" / "log.jsonl")
+    assert s["steps"] == 2 and [x["samples"] for x in rows] == [8, 16]
+    assert (tmp_path / "dp" / "train" / "final" / "model.safetensors").exists()
