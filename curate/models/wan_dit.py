@@ -109,7 +109,9 @@ class LayerNorm(nn.LayerNorm):
     """LayerNorm computed in fp32 (Wan's norms are fp32 islands)."""
 
     def forward(self, x):
-        return super().forward(x.float()).type_as(x)
+        w = self.weight.float() if self.weight is not None else None
+        b = self.bias.float() if self.bias is not None else None
+        return F.layer_norm(x.float(), self.normalized_shape, w, b, self.eps).type_as(x)
 
 
 def cast(x: torch.Tensor, lin: nn.Module) -> torch.Tensor:

@@ -173,11 +173,14 @@ def test_overfits_handful_of_windows(head):
     before = _eval_value_loss(m, batch, head)
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
     m.train()
-    for step in range(250):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)           # tiny matmuls: threads only add contention
+    for step in range(150 if head == "flow" else 80):
         out = m.training_loss(batch, generator=torch.Generator().manual_seed(step), lam=0.0, prefix_p=0.0)
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
+    torch.set_num_threads(threads)
     m.eval()
     after = _eval_value_loss(m, batch, head)
     assert after * 10 <= before, (before, after)
@@ -189,3 +192,14 @@ def test_5b_param_counts_on_meta():
     n = m.num_params()
     assert n["video"] == 4_999_787_712        # Wan2.2-TI2V-5B DiT
     assert 0.6e9 <= n["value"] <= 0.7e9       # 666,075,137
+
+
+def test_bf16_weights_and_autocast_run():
+    m = WVM(get_wvm_config("wvm-tiny", bf16=True)).to(torch.bfloat16).train()
+    cur, fut, text, lens, *_ = _inputs()
+    batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5), text=text, text_lens=lens)
+    out = m.training_loss(batch)
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"]) and m.value.blocks[0].ffn[0].weight.grad.dtype == torch.bfloat16
+    y = m.predict_values(cur, text, lens, torch.rand(2), samples=2)
+    assert y.shape == (2, 2, 4) and torch.isfinite(y).all()
