@@ -9,7 +9,8 @@ Public API (what training and scoring call)
     batch: ``cur`` [B,C,1,h,w] clean current latent, ``fut`` [B,C,1,h,w] clean future latent,
     ``values`` [B,H+1] (prefix + chunk, in [0,1]), ``text`` [B,L,text_dim] zero padded,
     ``text_lens`` [B]. Returns ``loss``, ``value_loss``, ``video_loss`` (scalars; video_loss
-    is 0 when lam == 0, in which case the future tokens are not even computed).
+    is 0 when lam == 0 or the video stream is frozen; then the future tokens are not even
+    computed, since nothing the value stream reads depends on them).
 ``WVM.predict_values(cur, text, text_lens, prefix, steps=1, samples=1, generator=None,
     clamp=False) -> Tensor[B, samples, H]``   (no grad; flow: Euler from noise; hlgauss:
     expectation decoding, ``steps``/noise unused; ``clamp`` clips to [0,1], off by default).
@@ -315,7 +316,8 @@ class WVM(nn.Module):
             value_in = torch.cat([prefix[:, None], torch.zeros(B, H, device=dev)], 1)
             t_value = torch.cat([zeros, torch.full((B, H), 1000.0, device=dev)], 1)
         fut_in = t_fut = None
-        if lam > 0:
+        video_on = lam > 0 and not cfg.freeze_video   # frozen: nothing to learn from L_video
+        if video_on:
             tau_f = sample_tau(B, cfg.tau_sampling, dev, generator)
             eps_f = torch.randn(fut.shape, device=dev, generator=generator, dtype=torch.float32)
             tf = tau_f.view(B, 1, 1, 1, 1)
@@ -327,7 +329,7 @@ class WVM(nn.Module):
             value_loss = F.mse_loss(pred[..., 0], chunk - eps_v)
         else:
             value_loss = hlgauss_loss(pred, chunk)
-        if lam > 0:
+        if video_on:
             video_loss = F.mse_loss(-out["video"], fut.float() - eps_f)
         else:
             video_loss = torch.zeros((), device=dev)

@@ -60,3 +60,12 @@ def test_pth_is_weights_only(tmp_path):
     torch.save({"a": Evil()}, tmp_path / "evil.pth")
     with pytest.raises(Exception):
         load_state_dict_file(tmp_path / "evil.pth")
+
+
+def test_loaded_params_are_trainable_and_frozen_flag_survives(tmp_path):
+    m = WVM(get_wvm_config("wvm-tiny"))
+    m.freeze_video(True)
+    save_wvm(m, tmp_path / "f")
+    m2 = load_wvm(tmp_path / "f")
+    assert all(not p.requires_grad for p in m2.video.parameters())
+    assert all(p.requires_grad for p in m2.value.parameters())

@@ -128,7 +128,7 @@ def test_training_loss_backward_and_switches():
     # lambda = 0: no video loss
     out0 = m.training_loss(batch, lam=0.0)
     assert out0["video_loss"] == 0 and torch.equal(out0["loss"], out0["value_loss"])
-    # frozen video stream: no grads reach it
+    # frozen video stream: no grads reach it, future tokens skipped
     m.zero_grad(set_to_none=True)
     m.freeze_video(True)
     m.training_loss(batch)["loss"].backward()
@@ -203,3 +203,23 @@ def test_bf16_weights_and_autocast_run():
     assert torch.isfinite(out["loss"]) and m.value.blocks[0].ffn[0].weight.grad.dtype == torch.bfloat16
     y = m.predict_values(cur, text, lens, torch.rand(2), samples=2)
     assert y.shape == (2, 2, 4) and torch.isfinite(y).all()
+
+
+def test_current_stream_equals_plain_wan_dit_on_current_latent():
+    """With no future tokens the WVM video stream is exactly the Wan DiT run on the current
+    latent at t = 0 (the DiT itself is checked against diffusers in test_dit.py)."""
+    m = _model()
+    cur, fut, text, lens, *_ = _inputs()
+    with torch.no_grad():
+        tok = m(cur, text, lens)["cur_tokens"]
+        e, _ = m.video.embed_time(torch.zeros(tok.shape[:2]))
+        ours = m.video.unpatchify(m.video.head(tok, e).float(), (1, 2, 2))
+        ref = m.video(cur, torch.zeros(2), m._mask_text(text, lens))
+    torch.testing.assert_close(ours, ref, atol=1e-6, rtol=1e-6)
+
+
+def test_small_presets_share_text_dim():
+    from curate.models.configs import get_text_config
+    d = get_text_config("text-tiny").d_model
+    assert get_wvm_config("wvm-tiny").video.text_dim == d == get_wvm_config("wvm-small").video.text_dim
+    assert get_wvm_config("wvm-5b").video.text_dim == get_text_config("umt5-xxl").d_model == 4096
