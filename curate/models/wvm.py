@@ -19,6 +19,11 @@ Public API (what training and scoring call)
 ``WVM.forward(cur, text, text_lens, value_in, t_value, fut=None, t_fut=None) -> dict``
     (``value`` [B,H+1,out], ``video`` Wan prediction for ``fut`` [B,C,1,h,w] or None).
 ``WVM.freeze_video(flag=True)``     ablation: video stream frozen.
+``WVM.mot_layers``                  list of ``MoTLayer`` (video.blocks[i] + value.blocks[i]): the
+                                    units to wrap with FSDP2 / activation checkpointing; the
+                                    embeddings and heads stay in ``video``/``value``. (The cached
+                                    ``value_forward`` calls value blocks' methods directly, so
+                                    run scoring unsharded.)
 
 Conventions
 -----------
@@ -159,12 +164,60 @@ def mot_mask(lc: int, lf: int, lv: int, device=None) -> torch.Tensor:
     return m
 
 
+class MoTLayer(nn.Module):
+    """One coupled layer: Wan block (video tokens) + value block sharing the self-attention."""
+
+    def __init__(self, vb: WanBlock, wb: WanBlock, owner: "WVM"):
+        super().__init__()
+        self.vb, self.wb = vb, wb
+        object.__setattr__(self, "_owner", owner)   # for cfg.attn_impl; not a child module
+
+    def forward(self, xc, e0c, rc, ctx_c, xf, e0f, rf, xv, e0v, ctx_v):
+        """Tokens x* [B, L*, D*] fp32, modulation inputs e0* [B, L*, 6, D*], RoPE tables r* =
+        (cos, sin), embedded text ctx_c / ctx_v. xf/xv may be None (no future / value tokens).
+        Returns (xc, xf, xv, k_cur, v_cur)."""
+        vb, wb = self.vb, self.wb
+        mc = vb.mod(e0c)
+        qc, kc, vc = vb.self_qkv(xc, mc, *rc)
+        mf = mv = None
+        if xf is not None:
+            mf = vb.mod(e0f)
+            qf, kf, vf = vb.self_qkv(xf, mf, *rf)
+        if xv is not None:
+            mv = wb.mod(e0v)
+            qv, kv, vv = wb.self_qkv(xv, mv)          # value tokens: no RoPE
+        sdpa = F.scaled_dot_product_attention
+        if self._owner.cfg.attn_impl == "joint":
+            qs, ks, vs, lens = [qc], [kc], [vc], [qc.shape[2]]
+            for extra in ((qf, kf, vf) if xf is not None else None, (qv, kv, vv) if xv is not None else None):
+                if extra is not None:
+                    qs.append(extra[0]); ks.append(extra[1]); vs.append(extra[2]); lens.append(extra[0].shape[2])
+            lc = lens[0]
+            lf = qf.shape[2] if xf is not None else 0
+            lv = qv.shape[2] if xv is not None else 0
+            mask = mot_mask(lc, lf, lv, xc.device)
+            o = sdpa(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=mask)
+            oc, of, ov = o[:, :, :lc], o[:, :, lc:lc + lf], o[:, :, lc + lf:]
+        else:
+            oc = sdpa(qc, kc, vc)
+            of = sdpa(qf, torch.cat([kc, kf], 2), torch.cat([vc, vf], 2)) if xf is not None else None
+            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2)) if xv is not None else None
+        ckv = vb.cross_kv(ctx_c)
+        xc = vb.finish(xc, unheads(oc), mc, ckv)
+        if xf is not None:
+            xf = vb.finish(xf, unheads(of), mf, ckv)
+        if xv is not None:
+            xv = wb.finish(xv, unheads(ov), mv, wb.cross_kv(ctx_v))
+        return xc, xf, xv, kc, vc
+
+
 class WVM(nn.Module):
     def __init__(self, cfg: WVMConfig):
         super().__init__()
         self.cfg = cfg
         self.video = WanDiT(cfg.video)
         self.value = ValueDiT(cfg)
+        object.__setattr__(self, "_mot", [MoTLayer(vb, wb, self) for vb, wb in zip(self.video.blocks, self.value.blocks)])
         if cfg.freeze_video:
             self.freeze_video(True)
 
@@ -196,41 +249,15 @@ class WVM(nn.Module):
         keep = torch.arange(text.shape[1], device=text.device)[None] < text_lens.to(text.device)[:, None]
         return text * keep[..., None].to(text.dtype)
 
-    # ------------------------------------------------------------------ one coupled layer
-    def _layer(self, i, xc, e0c, rc, ctx_c, xf, e0f, rf, xv, e0v, ctx_v):
-        vb, wb = self.video.blocks[i], self.value.blocks[i]
-        mc = vb.mod(e0c)
-        qc, kc, vc = vb.self_qkv(xc, mc, *rc)
-        mf = mv = None
-        if xf is not None:
-            mf = vb.mod(e0f)
-            qf, kf, vf = vb.self_qkv(xf, mf, *rf)
-        if xv is not None:
-            mv = wb.mod(e0v)
-            qv, kv, vv = wb.self_qkv(xv, mv)          # value tokens: no RoPE
-        sdpa = F.scaled_dot_product_attention
-        if self.cfg.attn_impl == "joint":
-            qs, ks, vs, lens = [qc], [kc], [vc], [qc.shape[2]]
-            for extra in ((qf, kf, vf) if xf is not None else None, (qv, kv, vv) if xv is not None else None):
-                if extra is not None:
-                    qs.append(extra[0]); ks.append(extra[1]); vs.append(extra[2]); lens.append(extra[0].shape[2])
-            lc = lens[0]
-            lf = qf.shape[2] if xf is not None else 0
-            lv = qv.shape[2] if xv is not None else 0
-            mask = mot_mask(lc, lf, lv, xc.device)
-            o = sdpa(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=mask)
-            oc, of, ov = o[:, :, :lc], o[:, :, lc:lc + lf], o[:, :, lc + lf:]
-        else:
-            oc = sdpa(qc, kc, vc)
-            of = sdpa(qf, torch.cat([kc, kf], 2), torch.cat([vc, vf], 2)) if xf is not None else None
-            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2)) if xv is not None else None
-        ckv = vb.cross_kv(ctx_c)
-        xc = vb.finish(xc, unheads(oc), mc, ckv)
-        if xf is not None:
-            xf = vb.finish(xf, unheads(of), mf, ckv)
-        if xv is not None:
-            xv = wb.finish(xv, unheads(ov), mv, wb.cross_kv(ctx_v))
-        return xc, xf, xv, kc, vc
+    @property
+    def mot_layers(self) -> list:
+        """One ``MoTLayer`` per depth, each owning (not copying) video.blocks[i] and
+        value.blocks[i]; not registered as children, so state-dict keys stay Wan's. Wrap these
+        with FSDP2 ``fully_shard`` / activation checkpointing at paper scale."""
+        return self._mot
+
+    def _layer(self, i, *args):
+        return self._mot[i](*args)
 
     # ------------------------------------------------------------------ forward passes
     def forward(self, cur, text, text_lens, value_in=None, t_value=None, fut=None, t_fut=None):
@@ -253,7 +280,7 @@ class WVM(nn.Module):
             for i in range(len(self.video.blocks)):
                 args = (xc, e0c, (cc, sc), ctx_c, xf, e0f, rf, xv, e0v, ctx_v)
                 if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
-                    xc, xf, xv, _, _ = checkpoint(self._layer, i, *args, use_reentrant=False)
+                    xc, xf, xv, _, _ = checkpoint(self._mot[i], *args, use_reentrant=False)
                 else:
                     xc, xf, xv, _, _ = self._layer(i, *args)
             out = {"cur_tokens": xc, "value": None, "video": None}
