@@ -13,9 +13,14 @@
 Tokenisation follows Wan: ``max_length=512``, padding to max_length, truncation, then the
 encoder runs with the attention mask and the padded positions are dropped.
 Note: the official Wan file ``models_t5_umt5-xxl-enc-bf16.pth`` uses Wan's own T5 module
-names (``token_embedding``, ``blocks.N.attn.{q,k,v,o}``, ``blocks.N.ffn.{gate.0,fc1,fc2}``,
-``blocks.N.pos_embedding.embedding``, ``norm``) and is NOT loaded here; use the
-transformers-format ``google/umt5-xxl`` encoder weights instead.
+names and is NOT loaded here (use transformers-format umT5-XXL encoder weights). The mapping,
+if someone needs it (unverified against the real file): ``token_embedding`` ->
+``shared``/``encoder.embed_tokens``; ``blocks.N.norm1`` -> ``encoder.block.N.layer.0.layer_norm``;
+``blocks.N.attn.{q,k,v,o}`` -> ``encoder.block.N.layer.0.SelfAttention.{q,k,v,o}``;
+``blocks.N.pos_embedding.embedding`` -> ``...layer.0.SelfAttention.relative_attention_bias``
+(umT5: one per block); ``blocks.N.norm2`` -> ``...layer.1.layer_norm``; ``blocks.N.ffn.gate.0``
+/ ``fc1`` / ``fc2`` -> ``...layer.1.DenseReluDense.wi_0`` / ``wi_1`` / ``wo``; ``norm`` ->
+``encoder.final_layer_norm``.
 """
 from __future__ import annotations
 
