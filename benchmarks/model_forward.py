@@ -109,14 +109,16 @@ def main():
     for _ in range(a.warmup):
         step()
     sync()
-    t0 = time.perf_counter()
+    times = []
     for _ in range(a.iters):
+        t0 = time.perf_counter()
         step()
-    sync()
-    dt = (time.perf_counter() - t0) / a.iters
+        sync()
+        times.append(time.perf_counter() - t0)
+    dt = sorted(times)[len(times) // 2]          # median: robust to a shared, busy CPU
     mult = 3.0 if a.backward else 1.0
     achieved = fl * mult * B / dt
-    print(f"{'fwd+bwd' if a.backward else 'fwd'} batch {B}: {dt * 1e3:.1f} ms/batch, "
+    print(f"{'fwd+bwd' if a.backward else 'fwd'} batch {B}: {dt * 1e3:.1f} ms/batch (median of {a.iters}; min {min(times) * 1e3:.1f}), "
           f"{dt * 1e3 / B:.2f} ms/window, {achieved / 1e12:.3f} TFLOP/s, "
           f"MFU {100 * achieved / (a.peak_tflops * 1e12):.2f}% of {a.peak_tflops:.0f} TFLOP/s")
     if dev.type == "cuda":
