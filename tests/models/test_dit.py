@@ -22,7 +22,7 @@ def test_rope_split():
 
 def test_dit_matches_diffusers_per_token_timesteps():
     diffusers = pytest.importorskip("diffusers")
-    from tests.models._oracle import wan_dit_to_diffusers
+    from ._oracle import wan_dit_to_diffusers
     torch.manual_seed(0)
     ours = _randomize(WanDiT(TINY)).eval()
     ref = diffusers.WanTransformer3DModel(

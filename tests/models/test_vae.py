@@ -48,7 +48,7 @@ def test_official_key_names():
 
 def test_matches_diffusers():
     diffusers = pytest.importorskip("diffusers")
-    from tests.models._oracle import wan_vae_to_diffusers
+    from ._oracle import wan_vae_to_diffusers
     m = _vae()
     ref = diffusers.AutoencoderKLWan(
         base_dim=16, decoder_base_dim=16, z_dim=48, is_residual=True, in_channels=12, out_channels=12,
