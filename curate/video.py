@@ -185,7 +185,9 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
 
 # ----------------------------------------------------------------------------- decode
 
-def _convert(frame, size: tuple[int, int], interpolation: str) -> np.ndarray:
+def _convert(frame, size: tuple[int, int], interpolation: str, stats: dict | None = None) -> np.ndarray:
+    if stats is not None:
+        stats["frames_converted"] = stats.get("frames_converted", 0) + 1
     out_w, out_h = size
     sw, sh, x0, y0 = fit_dims(frame.width, frame.height, out_w, out_h)
     arr = frame.reformat(width=sw, height=sh, format="rgb24", interpolation=interpolation).to_ndarray()
@@ -197,12 +199,13 @@ def _convert(frame, size: tuple[int, int], interpolation: str) -> np.ndarray:
 def decode_resampled(path, *, target_fps: float, size: tuple[int, int], from_timestamp: float = 0.0,
                      to_timestamp: float | None = None, expected_frames: int | None = None,
                      source_fps: float | None = None, mode: str = "auto", threads: int = 0,
-                     interpolation: str = "AREA") -> Iterator[Frame]:
+                     interpolation: str = "AREA", stats: dict | None = None) -> Iterator[Frame]:
     """Stream the frames of one episode resampled to ``target_fps`` and cropped to ``size=(W, H)``.
 
     ``source_fps``: the dataset's fps (LeRobot ``info.json``); defaults to the
     container's. A disagreement > 1 % with the container raises :class:`BadMetadata`.
     ``mode``: ``'auto'`` | ``'sequential'`` | ``'sparse'`` (see module doc).
+    ``stats``: optional dict filled with ``mode``, ``packets_decoded``, ``frames_converted``.
     ``threads``: decoder threads (0 = FFmpeg's choice). Decoding runs in this process
     (no fork), so the PyAV fork caveat does not apply; do not fork while iterating.
     Raises :class:`VideoDecodeError` (unreadable/truncated/zero frames),
@@ -216,12 +219,13 @@ def decode_resampled(path, *, target_fps: float, size: tuple[int, int], from_tim
     container = _open(path)
     try:
         yield from _decode(container, path, target_fps, tuple(size), float(from_timestamp or 0.0),
-                           to_timestamp, expected_frames, source_fps, mode, threads, interpolation)
+                           to_timestamp, expected_frames, source_fps, mode, threads, interpolation,
+                           stats if stats is not None else {})
     finally:
         container.close()
 
 
-def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_fps, mode, threads, interp):
+def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_fps, mode, threads, interp, stats):
     import av
 
     stream = container.streams.video[0]
@@ -252,6 +256,7 @@ def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_
 
     codec = stream.codec_context.name
     sparse = mode == "sparse" or (mode == "auto" and codec in _SPARSE_CODECS)
+    stats.update(mode="sparse" if sparse else "sequential", packets_decoded=0, frames_converted=0)
     cc = stream.codec_context
     cc.thread_type = "AUTO"
     cc.thread_count = threads
@@ -287,12 +292,14 @@ def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_
         arr = None
         while not done(j) and want(j) <= i:
             if arr is None:
-                arr = _convert(frame, size, interp)
+                arr = _convert(frame, size, interp, stats)
             yield Frame(index=j, source_index=i, timestamp=(frame.pts * tbf - origin), image=arr)
             j += 1
         state["j"] = j
 
     def feed(pkt) -> Iterator[Frame]:
+        if pkt is not None:
+            stats["packets_decoded"] += 1
         try:
             frames = cc.decode(pkt)
         except av.error.FFmpegError as e:
@@ -366,6 +373,6 @@ def _decode(container, path, target_fps, size, from_ts, to_ts, expected, source_
     arr = None
     while j < total:
         if arr is None:
-            arr = _convert(frame, size, interp)
+            arr = _convert(frame, size, interp, stats)
         yield Frame(index=j, source_index=i, timestamp=(frame.pts * tbf - origin), image=arr)
         j += 1

@@ -150,3 +150,26 @@ def test_streaming_is_lazy(videos):
     first = next(gen)
     assert first.index == 0
     gen.close()
+
+
+def test_sample_v30_sparse_equals_sequential():
+    """The real lerobot 0.4.4 AV1 file (GOP 2, 8 episodes in one mp4)."""
+    p = "/work/shared/samples/lerobot-v3.0/videos/observation.images.agentview/chunk-000/file-000.mp4"
+    for a, b, n in [(8.3, 15.8, 150), (61.5, 72.7, 224)]:
+        kw = dict(target_fps=3, size=(96, 96), from_timestamp=a, to_timestamp=b, expected_frames=n, source_fps=20)
+        seq = list(decode_resampled(p, mode="sequential", **kw))
+        sp = list(decode_resampled(p, mode="auto", **kw))
+        assert [f.source_index for f in sp] == resample_indices(n, 20, 3, None).tolist()
+        assert [f.source_index for f in seq] == [f.source_index for f in sp]
+        assert all(np.array_equal(x.image, y.image) for x, y in zip(seq, sp))
+
+
+def test_sparse_decodes_fewer_frames(videos):
+    st = {}
+    for mode in ("sequential", "sparse"):
+        st[mode] = {}
+        out = list(decode_resampled(videos["av1"], target_fps=2, size=(16, 16), mode=mode, stats=st[mode]))
+        assert [f.source_index for f in out] == [0, 15, 30, 45, 60]
+    assert st["sequential"]["packets_decoded"] >= 61 and st["sequential"]["frames_converted"] == 5
+    # GOP 2: each wanted frame costs at most its keyframe + itself
+    assert st["sparse"]["packets_decoded"] <= 10 and st["sparse"]["frames_converted"] == 5
