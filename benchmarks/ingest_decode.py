@@ -64,12 +64,15 @@ def ffmpeg_full(path: str, codec: str) -> float:
     return time.perf_counter() - t
 
 
+LAST_STATS: dict = {}
+
+
 def ours(path: str, mode: str = "auto") -> tuple[float, int]:
     from curate.video import decode_resampled
 
     t = time.perf_counter()
     n = 0
-    for _ in decode_resampled(path, target_fps=2.0, size=(256, 256), mode=mode):
+    for _ in decode_resampled(path, target_fps=2.0, size=(256, 256), mode=mode, stats=LAST_STATS):
         n += 1
     return time.perf_counter() - t, n
 
@@ -107,7 +110,8 @@ def main() -> None:
         tf = best(lambda: ffmpeg_full(p, codec), a.repeat)
         to, n = best(lambda: ours(p), a.repeat)
         line = (f"{codec:5s} ffmpeg full decode {tf:6.2f}s ({n_src / tf:7.0f} src fps) | decode_resampled "
-                f"{to:6.2f}s ({n / to:6.1f} out fps, {n_src / to:7.0f} src fps covered) | ratio ffmpeg/ours {tf / to:5.2f}x")
+                f"{to:6.2f}s ({n / to:6.1f} out fps, {n_src / to:7.0f} src fps covered; {LAST_STATS['mode']}, "
+                f"{LAST_STATS['packets_decoded']} packets decoded) | ratio ffmpeg/ours {tf / to:5.2f}x")
         if codec == "av1":
             ts, _ = best(lambda: ours(p, "sequential"), 1)
             line += f" | sequential mode {ts:6.2f}s ({tf / ts:4.2f}x)"
