@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import re
 from dataclasses import dataclass, field
-from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Iterator, Mapping, Protocol, runtime_checkable
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -26,8 +25,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from curate.video import Frame
 
 __all__ = ["SourceConfig", "EpisodeRef", "ListingError", "SourceReader", "make_episode_key"]
-
-_EMPTY: Mapping[str, Any] = MappingProxyType({})
 
 
 @dataclass(frozen=True)
@@ -42,7 +39,7 @@ class SourceConfig:
     splits: tuple[str, ...] = ("train",)
     embodiment: str | None = None
     action_chunk: int = 10
-    options: Mapping[str, Any] = field(default_factory=lambda: _EMPTY)
+    options: Mapping[str, Any] = field(default_factory=dict)  # plain dict: picklable (Ray)
 
     def __post_init__(self) -> None:
         if isinstance(self.splits, str):  # tolerate `splits: train` in YAML
@@ -50,7 +47,7 @@ class SourceConfig:
         elif not isinstance(self.splits, tuple):
             object.__setattr__(self, "splits", tuple(self.splits))
         if self.options is None:
-            object.__setattr__(self, "options", _EMPTY)
+            object.__setattr__(self, "options", {})
 
 
 _SLUG = re.compile(r"[^A-Za-z0-9_-]+")

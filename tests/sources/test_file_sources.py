@@ -204,3 +204,17 @@ def test_safe_join(tmp_path):
         safe_join(root, "link/x.mp4")
     os.symlink(root / "a", root / "inner")
     assert safe_join(root, "inner/x.mp4") == root / "inner" / "x.mp4"  # symlink staying inside is fine
+
+
+def test_picklable_for_ray(pristine):
+    import pickle
+
+    for key, fmt in [("v30", "lerobot"), ("v21", "lerobot"), ("egodex", "egodex"), ("roboreward", "roboreward"),
+                     ("videofolder", "videofolder")]:
+        cfg = SourceConfig(name=key, format=fmt, path=pristine[key]["root"], options={"probe": True})
+        r = get_reader(cfg)
+        eps = list(r.list_episodes())
+        r2 = pickle.loads(pickle.dumps(r))
+        ep = pickle.loads(pickle.dumps(eps[0]))
+        assert ep == eps[0] and ep.episode_key == eps[0].episode_key
+        assert len(list(r2.frames(ep, 2.0, (16, 16)))) > 0
