@@ -35,6 +35,11 @@ class LeRobotV30Reader(LeRobotReaderBase):
                 uid = f"{self.cfg.name}:{ei}"
                 try:
                     tasks = d["tasks"][r] or []
+                    if tasks and isinstance(tasks[0], bytes):  # binary column: validate the text
+                        try:
+                            tasks = [t.decode("utf-8") for t in tasks]
+                        except UnicodeDecodeError as e:
+                            raise MissingInstruction(f"{f}: episode {ei} task is not valid UTF-8 ({e})") from e
                     if not tasks or not isinstance(tasks[0], str) or not tasks[0].strip():
                         raise MissingInstruction(f"{f}: episode {ei} has no task")
                     fr, to = d[vk + "from_timestamp"][r], d[vk + "to_timestamp"][r]

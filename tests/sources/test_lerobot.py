@@ -296,3 +296,12 @@ def test_readers_never_write(pristine):
     list(r.frames(eps[0], 2.0, (16, 16)))
     r.frame_data(eps[0])
     assert snap(root) == before
+
+
+def test_v30_non_utf8_task(fresh):
+    root = fresh("v30")
+    p = corrupt.v30_non_utf8_task(root, 1)
+    _, eps, errs = listing(root, name="u8")
+    assert [e.episode_index for e in eps] == [0, 2] and eps[0].task == "pick up the red cube"
+    assert [(e.unit_id, e.error_class) for e in errs] == [("u8:1", "MissingInstruction")]
+    assert p in errs[0].message and "UTF-8" in errs[0].message
