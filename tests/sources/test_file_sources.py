@@ -218,3 +218,14 @@ def test_picklable_for_ray(pristine):
         ep = pickle.loads(pickle.dumps(eps[0]))
         assert ep == eps[0] and ep.episode_key == eps[0].episode_key
         assert len(list(r2.frames(ep, 2.0, (16, 16)))) > 0
+
+
+def test_egodex_length_mismatch(fresh):
+    root = fresh("egodex")
+    corrupt.rewrite_video_length(os.path.join(root, "part2", "stack_cups", "0.mp4"), 20, fps=30, codec="h264")
+    r, eps, errs = listing(root, fmt="egodex")
+    assert not errs
+    from curate.sources.errors import LengthMismatch
+
+    with pytest.raises(LengthMismatch, match=r"stack_cups/0.mp4.*30 frames.*20 frames"):
+        list(r.frames(eps[2], 2.0, (16, 16)))
