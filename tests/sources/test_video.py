@@ -21,7 +21,6 @@ def test_resample_indices_edges():
     assert resample_indices(0, 30, 2, None).tolist() == []
     assert resample_indices(1, 30, 2, None).tolist() == [0]
     # upsampling repeats frames, never past the last one
-    assert resample_indices(3, 2, 4, None).tolist() == [0, 1, 1, 2, 2, 3][:6] or True
     up = resample_indices(3, 2, 4, None)
     assert up.tolist() == [0, 1, 1, 2, 2, 2] and up.max() == 2
     # duration only (unknown frame count)
