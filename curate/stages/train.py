@@ -59,7 +59,7 @@ TRAIN_DEFAULTS = {
     "min_lr_ratio": 0.1, "betas": [0.9, 0.95], "weight_decay": 0.0, "grad_clip": 1.0,
     "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
     "workers": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
-    "val_max_episodes": 16, "bf16": None,
+    "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
 }
 MODEL_DEFAULTS = {
     "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "video_init": None,
@@ -315,8 +315,15 @@ def _copy_encoders(enc_dir: Path, out: Path) -> dict:
             shutil.copy2(enc_dir / "text" / "tasks.json", tmp / "text" / "tasks.json")
     vae = json.loads((dst / "vae" / "config.json").read_text())
     txt = json.loads((dst / "text_encoder" / "config.json").read_text())
-    return {"encode_dir": str(enc_dir.resolve()), "vae": "encoders/vae", "vae_sha256": vae["weights_sha256"],
-            "vae_mode": vae["vae_mode"], "text_encoder": "encoders/text_encoder",
+    # "vae" / "text_encoder": specs in the form curate score's loaders take (preset + weights path)
+    vae_w = vae["weights_path"] if vae["weights"] == "external" else str((dst / "vae" / vae["weights"]).resolve())
+    text_spec = {"preset": txt["preset"], "seed": txt["text_config"].get("seed", 0)}
+    if txt["weights"] == "external":
+        text_spec["path"] = txt["weights_path"]
+    return {"encode_dir": str(enc_dir.resolve()), "encoders_dir": "encoders",
+            "vae": {"preset": vae["preset"], "path": vae_w, "dir": str((dst / "vae").resolve())},
+            "vae_sha256": vae["weights_sha256"], "vae_mode": vae["vae_mode"],
+            "text_encoder": {**text_spec, "dir": str((dst / "text_encoder").resolve())},
             "text_encoder_sha256": txt["weights_sha256"], "text_table": "encoders/text/table.safetensors",
             "text_table_sha256": file_sha256(dst / "text" / "table.safetensors")}
 
@@ -503,20 +510,106 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
 
 
 # ----------------------------------------------------------------------------- validation
-def validate(recipe: dict, model, out: Path, step: int) -> dict | None:
-    """Score held-out episodes with ``curate.value.inference`` (the code ``curate score``
-    uses) and, where annotations exist, the bench metrics; append to ``val.jsonl``."""
+def _ingest_dir(recipe: dict) -> Path:
+    t = recipe.get("train") or {}
+    return Path(t["ingest_dir"]) if t.get("ingest_dir") else Path(recipe["output"]) / "ingest"
+
+
+def _annotations(recipe: dict) -> dict[tuple[str, int], dict]:
+    """Bench annotations of every source that has them (``<source>/annotations.parquet``,
+    the synthetic generator's convention): (dataset, episode_index) -> row."""
+    import pyarrow.parquet as pq
+
+    out = {}
+    for s in recipe["sources"]:
+        p = Path(s["path"]) / "annotations.parquet"
+        if p.exists():
+            for r in pq.read_table(p).to_pylist():
+                out[(s["name"], int(r["episode_index"]))] = r
+    return out
+
+
+def validation_episodes(recipe: dict) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    t = train_config(recipe)
+    cat = pq.read_table(_ingest_dir(recipe) / "episodes.parquet").to_pylist()
+    ok = [r for r in cat if r["status"] == "ok"]
+    if t["val_episodes"]:
+        want = set(t["val_episodes"])
+        eps = [r for r in ok if r["episode_key"] in want]
+    else:
+        eps = [r for r in ok if r["pool"] == "eval"]
+    return eps[: int(t["val_max_episodes"])] if t["val_max_episodes"] else eps
+
+
+def run_validation(recipe: dict, model, out: Path, step: int, episodes: list[dict] | None = None,
+                   stride: int | None = None) -> dict | None:
+    """Score held-out episodes with :func:`curate.value.inference.score_episode` — the code
+    ``curate score`` runs — using the encoders saved next to the checkpoints, and compute the
+    bench metrics (``curate.value.metrics``) where annotations exist, with the linear-in-time
+    baseline for reference. Returns {step, episodes, metrics, baseline, curves}."""
+    import torch
+
+    from ..framestore import read_episode
+    from ..textstore import load_vae, read_table
+    from ..value import metrics as M
+    from ..value.inference import score_episode
+
+    eps = validation_episodes(recipe) if episodes is None else episodes
+    if not eps:
+        return None
+    t = train_config(recipe)
+    stride = int(stride or t.get("val_stride") or (recipe.get("score") or {}).get("stride") or 1)
+    vae, _ = load_vae(out / "encoders" / "vae", device=next(model.parameters()).device)
+    table = read_table(out / "encoders" / "text")
+    ann = _annotations(recipe)
+    was_training = model.training
+    model.eval()
+    per, curves = [], {}
+    frames_dir = _ingest_dir(recipe) / "frames"
     try:
-        from ..value import inference  # noqa: F401  (branch `score`)
-    except ImportError:
+        for e in eps:
+            meta, frames = read_episode(frames_dir, e["frames_shard"], e["episode_key"])
+            vals, _ = score_episode(model, vae, frames, table[e["task_key"]], stride=stride,
+                                    seed=int(recipe.get("seed", 0)), episode_key=e["episode_key"])
+            curves[e["episode_key"]] = vals.tolist()
+            a = ann.get((e["dataset"], int(e["episode_index"])))
+            if a is None or a["type"] not in M.METRIC_OF_TYPE:
+                continue
+            T = int(a["T"])
+            src = np.asarray(meta["source_index"], np.float64)
+            v_src = np.interp(np.arange(T), src, vals) if len(src) != T or src[-1] != T - 1 else vals
+            m_, n_ = (None if a["m"] is None else int(a["m"])), (None if a["n"] is None else int(a["n"]))
+            r = M.score_trajectory(a["type"], m_, n_, T, v_src)
+            b = M.score_trajectory(a["type"], m_, n_, T, M.linear_baseline(T))
+            per.append({"episode_key": e["episode_key"], "type": a["type"], "metric": r["metric"],
+                        "value": r["value"], "linear": b["value"]})
+    finally:
+        model.train(was_training)
+    summary, base = {}, {}
+    for metric in M.METRICS:
+        rows = [p for p in per if p["metric"] == metric]
+        if rows:
+            summary[metric] = M.summarize([p["value"] for p in rows])
+            base[metric] = M.summarize([p["linear"] for p in rows])
+    return {"step": step, "episodes": len(eps), "metrics": summary, "linear_baseline": base,
+            "per_episode": per, "curves": curves}
+
+
+def validate(recipe: dict, model, out: Path, step: int) -> dict | None:
+    """The validation hook: :func:`run_validation`, appended to ``val.jsonl``."""
+    try:
+        from ..value import inference  # noqa: F401
+    except ImportError:  # pragma: no cover - the score branch is merged in this build
         log.warning("validation skipped: curate.value.inference is not available in this build")
         return None
-    from .train_val import run_validation
-
     res = run_validation(recipe, model, out, step)
     if res is not None:
         with open(out / "val.jsonl", "a") as f:
-            f.write(json.dumps(res, default=float) + "\n")
+            f.write(json.dumps({k: v for k, v in res.items() if k != "curves"}, default=float) + "\n")
+        if res["metrics"]:
+            log.info("validation step %d: %s", step, {k: v["mean"] for k, v in res["metrics"].items()})
     return res
 
 

@@ -159,3 +159,18 @@ def vae_frames_cost(T: int, anchors: Sequence[int], patterns: Sequence[str] | No
         else:
             n += (max(tds) - min(tds)) + per_window
     return n
+
+
+def encode_current_windows(vae, frames: np.ndarray, anchors: Sequence[int], h: int = H, device=None, dtype=None,
+                           mode: str = "window") -> torch.Tensor:
+    """Current latents only (scoring: prefix + current frames, no future) -> [n, C, 1, h', w'].
+
+    The hook ``curate.value.inference.window_encoder`` picks up. ``mode`` must be the
+    ``vae_mode`` the shards were encoded with (``<encoders>/vae/config.json``); in 'window'
+    mode (the default) a window's latent does not depend on which other windows are encoded
+    with it, so any block size gives the same numbers as training. ('episode' mode latents
+    depend on the first anchor of each phase group: score whole episodes in one call.)
+    """
+    cur, _ = encode_windows(vae, frames, [int(a) for a in anchors], None, mode, with_future=False, h=h,
+                            device=device, batch_size=max(len(anchors), 1))
+    return cur if dtype is None else cur.to(dtype)

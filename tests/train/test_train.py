@@ -95,7 +95,8 @@ def test_sigkill_and_resume_continue_the_same_loss_trajectory(encoded, tmp_path)
     assert len(list((out / "checkpoints").glob("step_*"))) == 2  # keep_checkpoints
     m = load_wvm(out / "final")
     meta = json.loads((out / "final" / "curate.json").read_text())
-    assert (out / meta["vae"] / "config.json").exists() and (out / meta["text_table"]).exists()
+    assert Path(meta["vae"]["dir"], "config.json").exists() and (out / meta["text_table"]).exists()
+    assert Path(meta["vae"]["path"]).exists() and meta["vae"]["preset"] == "vae-small"
     assert (out / "loss.png").stat().st_size > 1000 and (out / "log.csv").exists()
     assert sum(p.numel() for p in m.parameters()) > 0
 
