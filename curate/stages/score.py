@@ -68,7 +68,7 @@ DEFAULTS = {
     "checkpoint": None, "vae": None, "text_encoder": None, "ingest": None,
     "stride": 1, "steps": 1, "samples": 1, "seed": None, "batch_size": 8, "block": 8, "exact": None,
     "clamp": False, "episodes_per_unit": 64, "gpus_per_actor": 0, "cpus_per_actor": 1, "max_actors": None,
-    "device": "auto", "datasets": None,
+    "device": "auto", "datasets": None, "vae_mode": None,
     "segments": {"smooth": 3, "flat_frac": 0.3, "min_len": 2, "min_drop": 0.05, "done_value": 0.9},
     "success_value": 0.8,
 }
@@ -187,6 +187,8 @@ class ScoreStage(Stage):
         self.ck_metadata = ck_meta.get("metadata") or {}
         self.vae_spec = self.cfg["vae"] or self.ck_metadata.get("vae") or "vae-small"
         self.text_spec = self.cfg["text_encoder"] or self.ck_metadata.get("text_encoder") or "text-tiny"
+        # how the encode stage encoded windows (encoding.MODES); scoring must do the same
+        self.vae_mode = self.cfg.get("vae_mode") or self.ck_metadata.get("vae_mode") or "window"
         self.checkpoint_hash = file_sha256(self.checkpoint / "model.safetensors")
         self.catalog_hash = file_sha256(self.ingest_dir / "episodes.parquet")
         self._plan_units: list[str] = []
@@ -197,7 +199,8 @@ class ScoreStage(Stage):
             skip.add("batch_size")  # exact mode: the batch size changes speed, never the values
         keep = {k: v for k, v in self.cfg.items() if k not in skip}
         return {"score": keep, "checkpoint_hash": self.checkpoint_hash, "catalog_hash": self.catalog_hash,
-                "vae": self.vae_spec, "text_encoder": self.text_spec, "code_version": __version__}
+                "vae": self.vae_spec, "text_encoder": self.text_spec, "vae_mode": self.vae_mode,
+                "code_version": __version__}
 
     def _exact_default(self) -> bool:
         ex = self.cfg["exact"]
@@ -275,6 +278,9 @@ class ScoreStage(Stage):
 
 
 def _load_vae(spec, device):
+    """A VAE spec → WanVAE (eval): {"dir": encoders/vae} (what ``curate encode``/``train`` save and
+    the checkpoint metadata names), {"preset", "path"} (weights file), or a preset name
+    (random weights, seeded by ``seed``: tests and demos only)."""
     import torch
 
     from ..models.configs import get_vae_config
@@ -284,6 +290,10 @@ def _load_vae(spec, device):
         spec = {"path": spec, "preset": "wan2.2-vae"}
     if isinstance(spec, str):
         spec = {"preset": spec}
+    if spec.get("dir") and (Path(spec["dir"]) / "config.json").is_file():
+        from ..textstore import load_vae
+
+        return load_vae(spec["dir"], device=device)[0].eval()
     cfg = get_vae_config(spec.get("preset", "wan2.2-vae"))
     if spec.get("path"):
         return WanVAE.from_pretrained(spec["path"], cfg, device=device)
@@ -293,11 +303,28 @@ def _load_vae(spec, device):
 
 
 def _load_text(spec):
-    from ..models.text import TextEncoder
+    """A text-encoder spec → (TextEncoder, text table {task_key: [L, D]} or {})."""
+    from ..models.text import TEXT_PRESETS, TextEncoder
 
     if isinstance(spec, str):
         spec = {"preset": spec}
-    return TextEncoder.from_preset(spec.get("preset", "umt5-xxl"), spec.get("path"))
+    table = {}
+    if spec.get("dir") and (Path(spec["dir"]) / "config.json").is_file():
+        from ..textstore import load_text_encoder, read_table
+
+        enc = load_text_encoder(spec["dir"])[0]
+        tdir = Path(spec["dir"]).parent / "text"
+        if (tdir / "table.safetensors").is_file():
+            table = read_table(tdir)
+        return enc, table
+    cfg = TEXT_PRESETS[spec.get("preset", "umt5-xxl")]()
+    if cfg.kind == "umt5":
+        if not spec.get("path"):
+            raise StageError("score: the umt5-xxl text encoder needs a local path")
+        return TextEncoder.from_pretrained(spec["path"]), table
+    if "seed" in spec:
+        cfg.seed = int(spec["seed"])
+    return TextEncoder.from_config(cfg), table
 
 
 class ScoreWorker(Worker):
@@ -319,16 +346,17 @@ class ScoreWorker(Worker):
             torch.set_num_threads(max(1, int(stage.cpus_per_worker)))
         self.model = load_wvm(stage.checkpoint, device=self.device).eval()
         self.vae = _load_vae(stage.vae_spec, self.device).eval()
-        self.text = _load_text(stage.text_spec)
-        self.text_cache: dict[str, Any] = {}
+        self.text, self.text_cache = _load_text(stage.text_spec)  # the encode stage's table, if any
         self.icfg = InferenceConfig(stride=int(c["stride"]), steps=int(c["steps"]), samples=int(c["samples"]),
                                     seed=int(c["seed"]), batch_size=int(c["batch_size"]), block=int(c["block"]),
-                                    exact=c["exact"], clamp=bool(c["clamp"]))
+                                    exact=c["exact"], clamp=bool(c["clamp"]), vae_mode=stage.vae_mode)
         self.engine_cls = ScoringEngine
 
     def _text(self, task_key: str, task: str):
-        if task_key not in self.text_cache:
-            self.text_cache[task_key] = self.text.encode([task])[0]
+        import torch
+
+        if task_key not in self.text_cache:  # stored like the encode stage's table: bf16
+            self.text_cache[task_key] = self.text.encode([task])[0].to(torch.bfloat16).float()
         return self.text_cache[task_key]
 
     def _inputs(self, eps: list[dict], result: UnitResult):

@@ -108,6 +108,8 @@ class InferenceConfig:
     block: int = 8           # windows per episode encoded + video-cached together
     exact: bool | None = None  # batch-invariant shapes; None: True on CPU, False on GPU
     clamp: bool = False      # clip window predictions to [0, 1]
+    vae_mode: str = "window"  # curate.value.encoding mode the checkpoint's windows were encoded with
+
 
     def resolved_exact(self, device) -> bool:
         return (torch.device(device).type == "cpu") if self.exact is None else bool(self.exact)
@@ -245,8 +247,13 @@ class ScoringEngine:
 
     # -- video side: blocks of windows, per episode (exact) or concatenated (fast)
     def _encode_block(self, slot: _Slot):
-        a = slot.anchors[slot.k: slot.k + self.cfg.block]
-        cur = self.encode(self.vae, slot.ep.frames, a, self.h, device=self.device)
+        # 'episode' VAE mode: latents depend on the phase groups of the whole episode → one block
+        n = len(slot.anchors) if self.cfg.vae_mode == "episode" else self.cfg.block
+        a = slot.anchors[slot.k: slot.k + n]
+        if self.cfg.vae_mode == "window":
+            cur = self.encode(self.vae, slot.ep.frames, a, self.h, device=self.device)
+        else:
+            cur = self.encode(self.vae, slot.ep.frames, a, self.h, device=self.device, mode=self.cfg.vae_mode)
         return a, cur
 
     @torch.no_grad()

@@ -106,3 +106,14 @@ def test_continuous_batching_refills(mv, eps):
     assert eng.stats.windows == sum(len(score_anchors(len(e.frames))) for e in eps)
     with pytest.raises(ValueError):
         ScoringEngine(m, vae, InferenceConfig(stride=5))
+
+
+def test_episode_vae_mode_scores_whole_episodes(mv, eps):
+    """encode's 'episode' VAE mode: latents depend on the whole episode's phase groups, so the
+    engine encodes each episode in one block; still batch-size invariant."""
+    pytest.importorskip("curate.value.encoding")
+    a = _run(mv, eps, batch_size=1, block=2, vae_mode="episode")
+    b = _run(mv, eps, batch_size=4, block=8, vae_mode="episode")
+    w = _run(mv, eps, batch_size=4, vae_mode="window")
+    assert all(np.array_equal(a[k].values, b[k].values) for k in a)
+    assert any(not np.array_equal(a[k].values, w[k].values) for k in a if len(a[k].values) > 5)

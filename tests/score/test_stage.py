@@ -189,3 +189,33 @@ def test_kill_and_rerun(tmp_path, ray_local, ingested, checkpoint, scored):
         a = pq.read_table(q_ref / f"{t}.parquet").replace_schema_metadata(None)
         b = pq.read_table(out / "quality" / f"{t}.parquet").replace_schema_metadata(None)
         assert a.equals(b), t
+
+
+def test_checkpoint_with_saved_encoders(tmp_path, ray_local, ingested):
+    """A checkpoint as `curate train` writes it: metadata names the encoders folder (VAE dir,
+    text encoder dir + the encode stage's text table, vae_mode); scoring uses them."""
+    import torch
+
+    from curate.models.checkpoint import save_wvm
+    from curate.stages.score import _load_text, _load_vae
+    from curate.stages.ingest import task_key
+    from curate.textstore import save_text_encoder, save_vae, write_table
+    from tests.score.conftest import tiny_model
+
+    enc = tmp_path / "train" / "encoders"
+    save_vae(enc / "vae", {"vae": "vae-small"}, 3, "window")
+    save_text_encoder(enc / "text_encoder", {"text": "text-tiny"})
+    tasks = {task_key(t): t for t in ("pick the cube", "push the block")}
+    write_table(enc / "text", {k: torch.full((3, 64), 0.5) for k in tasks}, tasks)
+    meta = {"vae": {"preset": "vae-small", "dir": str(enc / "vae")}, "vae_mode": "window",
+            "text_encoder": {"preset": "text-tiny", "dir": str(enc / "text_encoder")}}
+    ck = save_wvm(tiny_model(1), tmp_path / "train" / "ckpt", metadata=meta)
+    te, table = _load_text(meta["text_encoder"])
+    assert set(table) == set(tasks) and torch.equal(table[next(iter(tasks))], torch.full((3, 64), 0.5))
+    v1, v2 = _load_vae(meta["vae"], "cpu"), _load_vae(meta["vae"], "cpu")
+    assert all(torch.equal(a, b) for a, b in zip(v1.state_dict().values(), v2.state_dict().values()))
+    r = recipe_for(tmp_path / "out", ingested, ck, episodes_per_unit=5)
+    st = ScoreStage(quality_out_dir(r), r)
+    assert st.vae_mode == "window" and st.config()["vae"]["dir"] == str(enc / "vae")
+    rep = run_stage(st, RunOptions(quiet=True))
+    assert rep.exit_code == 0 and pq.read_table(quality_out_dir(r) / "episodes.parquet").num_rows == 5
