@@ -51,13 +51,17 @@ class LatentLookup:
         return self.lat[id(frames)][torch.as_tensor(np.asarray(anchors))]
 
 
-def run(model, vae, eps, cfg, encode=None):
-    eng = ScoringEngine(model, vae, cfg, encode_windows=encode)
-    t0 = time.perf_counter()
-    for _ in eng.run(eps):
-        pass
-    dt = time.perf_counter() - t0
-    return eng.stats.windows / dt, dt, eng.stats.windows
+def run(model, vae, eps, cfg, encode=None, repeats=1):
+    """(windows/s, seconds, windows): the fastest of ``repeats`` runs (the box is shared)."""
+    best = None
+    for _ in range(repeats):
+        eng = ScoringEngine(model, vae, cfg, encode_windows=encode)
+        t0 = time.perf_counter()
+        for _ in eng.run(eps):
+            pass
+        dt = time.perf_counter() - t0
+        best = dt if best is None else min(best, dt)
+    return eng.stats.windows / best, best, eng.stats.windows
 
 
 def main():
@@ -70,6 +74,8 @@ def main():
     ap.add_argument("--block", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scaling", type=int, nargs=3, default=[4, 8, 16])
+    ap.add_argument("--repeats", type=int, default=3, help="model-only runs: best of N")
+    ap.add_argument("--skip-full", action="store_true", help="only the model-only comparison")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -83,9 +89,9 @@ def main():
              "exact": InferenceConfig(batch_size=a.batch_size, block=a.block, exact=True),
              "fast": InferenceConfig(batch_size=a.batch_size, block=a.block, exact=False)}
     run(model, vae, eps[:1], modes["fast"])  # warm-up
-    for part, enc in (("model", lookup), ("full", None)):
+    for part, enc in (("model", lookup),) + ((("full", None),) if not a.skip_full else ()):
         for name, cfg in modes.items():
-            wps, dt, n = run(model, vae, eps, cfg, enc)
+            wps, dt, n = run(model, vae, eps, cfg, enc, repeats=a.repeats if part == "model" else 1)
             out[f"{part}/{name}"] = {"windows_per_s": round(wps, 2), "seconds": round(dt, 3), "windows": n}
         base = out[f"{part}/one_at_a_time"]["windows_per_s"]
         for name in ("exact", "fast"):
@@ -94,9 +100,12 @@ def main():
     for n in a.scaling:
         e = make_episodes(n, a.frames, a.res, model.cfg.video.text_dim, seed=1)
         lk = LatentLookup(vae, e)
-        wps, dt, nw = run(model, vae, e, modes["fast"], lk)
-        scale[n] = {"seconds": round(dt, 3), "windows": nw, "seconds_per_episode": round(dt / n, 4)}
+        wps, dt, nw = run(model, vae, e, modes["fast"], lk, repeats=a.repeats)
+        scale[n] = {"seconds": round(dt, 3), "windows": nw, "ms_per_window": round(1e3 * dt / nw, 3),
+                    "seconds_per_episode": round(dt / n, 4)}
     out["scaling_model_fast"] = scale
+    ms = [v["ms_per_window"] for v in scale.values()]
+    out["scaling_ms_per_window_max_over_min"] = round(max(ms) / min(ms), 2)
     for k, v in out.items():
         print(f"{k:24s} {v}")
     if a.json:
