@@ -37,14 +37,19 @@ def make_episodes(n, T, res, text_dim, seed=0):
 
 
 class LatentLookup:
-    """encode_windows stand-in: pre-encoded current latents per (episode frames id, anchor)."""
+    """encode_windows stand-in: pre-encoded current latents per (episode frames id, anchor).
+    ``random=True``: random latents of the right shape (the WVM's cost does not depend on them)."""
 
-    def __init__(self, vae, eps, h=4):
+    def __init__(self, vae, eps, h=4, random=False):
         self.lat = {}
         with torch.no_grad():
             for e in eps:
                 T = len(e.frames)
-                z = _default_encode_windows(vae, e.frames, np.arange(T), h)
+                if random:
+                    s = e.frames.shape[1] // 16
+                    z = torch.randn(T, 48, 1, s, s, generator=torch.Generator().manual_seed(T))
+                else:
+                    z = _default_encode_windows(vae, e.frames, np.arange(T), h)
                 self.lat[id(e.frames)] = z
 
     def __call__(self, vae, frames, anchors, h, device=None):
@@ -99,7 +104,7 @@ def main():
     scale = {}
     for n in a.scaling:
         e = make_episodes(n, a.frames, a.res, model.cfg.video.text_dim, seed=1)
-        lk = LatentLookup(vae, e)
+        lk = LatentLookup(vae, e, random=True)
         wps, dt, nw = run(model, vae, e, modes["fast"], lk, repeats=a.repeats)
         scale[n] = {"seconds": round(dt, 3), "windows": nw, "ms_per_window": round(1e3 * dt / nw, 3),
                     "seconds_per_episode": round(dt / n, 4)}
