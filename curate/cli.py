@@ -164,6 +164,64 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
     finish(_run(IngestStage(ingest_out_dir(r), r), g))
 
 
+@command("synth")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="Dataset folder to create.")
+@click.option("--episodes", type=click.IntRange(1), default=30, show_default=True)
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--fps", type=click.IntRange(1, 120), default=10, show_default=True)
+@click.option("--resolution", nargs=2, type=click.IntRange(16, 1024), default=(128, 128), show_default=True,
+              metavar="W H")
+@click.option("--types", default="expert,hesitation,retry", show_default=True,
+              help="Comma list of behaviours: expert, hesitation, retry, failure.")
+@click.option("--families", default="pick_place,push,stack", show_default=True, help="Comma list of task families.")
+@click.option("--codec", type=click.Choice(["libsvtav1", "h264"]), default="libsvtav1", show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
+def synth_cmd(g: Globals, out, episodes, seed, fps, resolution, types, families, codec, workers):
+    """Render the embedded robot dataset (LeRobot v3.0 + annotations.parquet + progress.parquet)."""
+    from .synth import run_synth
+
+    w, h = resolution
+    summary = run_synth(out, episodes=episodes, seed=seed, fps=fps, resolution=(h, w),
+                        types=tuple(t for t in types.split(",") if t),
+                        families=tuple(f for f in families.split(",") if f), codec=codec, workers=workers,
+                        overwrite=g.overwrite)
+    click.echo(f"synth: {summary.get('episodes')} episodes, {summary.get('frames')} frames -> {out}", err=True)
+
+
+@command("bench")
+@click.option("--values", type=click.Path(exists=True), default=None,
+              help="values.parquet from curate score (or a quality folder).")
+@click.option("--annotations", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="annotations.parquet or .jsonl: episode_index, type, m, n, T[, dataset].")
+@click.option("--baseline", "baselines", multiple=True, type=click.Choice(["linear", "motion"]),
+              help="Baselines scored through the same metrics (repeatable; default linear).")
+@click.option("--segments", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="segments.parquet: detection precision/recall/IoU (default: next to --values).")
+@click.option("--dataset-root", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Source dataset, for the motion baseline.")
+@click.option("--group-by", default="dataset", show_default=True, help="Annotation column of the table rows.")
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Write metrics.json/md, plots here.")
+def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root, group_by, out):
+    """Suboptimal-Value-Bench: Hesitation-RMSE, Retry-VOC, Expert-VOC."""
+    from .stages.bench import run_bench
+
+    if values and Path(values).is_dir():
+        qd = Path(values)
+        values = qd / "values.parquet"
+        if segments is None and (qd / "segments.parquet").exists():
+            segments = qd / "segments.parquet"
+    if segments is None and values and (Path(values).parent / "segments.parquet").exists():
+        segments = Path(values).parent / "segments.parquet"
+    if not baselines and values is None:
+        baselines = ("linear",)
+    try:
+        run_bench(values, annotations, out=out, baselines=baselines, dataset_root=dataset_root,
+                  segments=segments, group_by=group_by, verbose=g.verbosity >= 0)
+    except (ValueError, KeyError) as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_USAGE)
+
+
 def _run(stage, g: Globals) -> StageReport:
     from .stage import run_stage
 

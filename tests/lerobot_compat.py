@@ -15,7 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-LEROBOT_PY = Path(os.environ.get("CURATE_LEROBOT_PY", "/work/venv-lerobot/bin/python"))
+_REPO = Path(__file__).resolve().parent.parent
+# CI installs the reader environment at <repo>/.venv-lerobot (scripts/install.sh --test).
+LEROBOT_PY = Path(os.environ.get("CURATE_LEROBOT_PY") or os.environ.get("CURATE_LEROBOT_PYTHON")
+                  or _REPO / ".venv-lerobot" / "bin" / "python")
 
 _SCRIPT = r"""
 import json, sys

@@ -30,3 +30,18 @@ def test_bad_recipe_rejected_before_work(tmp_path):
 def test_source_spec_needs_format():
     r = CliRunner().invoke(main, ["ingest", "--source", "/data/x", "--out", "o"])
     assert r.exit_code == 2 and "FORMAT:PATH" in r.output
+
+
+def test_synth_then_bench_linear(tmp_path):
+    import json
+
+    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path / "d"), "--episodes", "6", "--seed", "3",
+                                  "--resolution", "64", "64"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "d" / "meta" / "info.json").exists() and (tmp_path / "d" / "annotations.parquet").exists()
+    r = CliRunner().invoke(main, ["bench", "--annotations", str(tmp_path / "d" / "annotations.parquet"),
+                                  "--baseline", "linear", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    assert "Retry-VOC" in r.output and "-1.000" in r.output
+    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert m["tables"]["expert_voc"]["linear"]["Average"]["mean"] == 1.0
