@@ -222,6 +222,34 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
         sys.exit(EXIT_USAGE)
 
 
+@command("report")
+@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Folder with metrics.json from curate bench (default: <output>/bench).")
+@click.option("--annotations", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Ground-truth annotations, for the value-vs-truth curves.")
+@click.option("--filter-report", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="filter_report.json from curate filter.")
+@click.option("--ingest", "ingest_dir", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Ingest folder (catalog + frame store), for thumbnails (default: <output>/ingest).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="HTML file (default: QUALITY_DIR/../report.html).")
+def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, ingest_dir, out):
+    """A self-contained HTML report of a scored run."""
+    import json
+
+    from .stages.report import build_report
+
+    qd = Path(quality_dir)
+    root = qd.parent
+    bench_dir = Path(bench_dir) if bench_dir else root / "bench"
+    metrics = json.loads((bench_dir / "metrics.json").read_text()) if (bench_dir / "metrics.json").exists() else None
+    fr = json.loads(Path(filter_report).read_text()) if filter_report else None
+    ingest_dir = Path(ingest_dir) if ingest_dir else (root / "ingest" if (root / "ingest").is_dir() else None)
+    page = build_report(qd, Path(out) if out else root / "report.html", metrics=metrics, annotations=annotations,
+                        filter_report=fr, ingest_dir=ingest_dir)
+    click.echo(f"report: {page}", err=True)
+
+
 def _run(stage, g: Globals) -> StageReport:
     from .stage import run_stage
 

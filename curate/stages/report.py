@@ -48,16 +48,28 @@ def _fmt(v: Any) -> str:
 
 
 def metrics_table(metrics: dict) -> str:
-    """HTML table from bench's metrics.json: rows = (method, dataset) groups."""
-    rows = metrics.get("rows", [])
-    if not rows:
+    """HTML table of bench's metrics.json: one row per (dataset, method), one column per metric."""
+    from ..value.metrics import METRIC_LABEL, METRICS
+
+    tables = metrics.get("tables") or {}
+    if not tables:
         return "<p>No benchmark metrics.</p>"
-    cols = ["method", "dataset", "hesitation_rmse", "retry_voc", "expert_voc", "n_hesitation", "n_retry",
-            "n_expert", "undefined_voc"]
-    cols = [c for c in cols if any(c in r for r in rows)]
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
-    body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in cols) + "</tr>" for r in rows)
-    return f'<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    groups = list(metrics.get("datasets", [])) + ["Average"]
+    head = "<th>dataset</th><th>method</th>" + "".join(
+        f"<th>{html.escape(METRIC_LABEL.get(m, m))}</th>" for m in METRICS)
+    body = []
+    for d in groups:
+        for mth in metrics.get("methods", []):
+            cells = []
+            for met in METRICS:
+                c = tables.get(met, {}).get(mth, {}).get(d)
+                txt = "–" if c is None else _fmt(c.get("mean"))
+                if c and c.get("undefined"):
+                    txt += f" <small>({c['undefined']} undef.)</small>"
+                cells.append(f"<td>{txt}</td>")
+            label = "WVM" if mth == "model" else mth
+            body.append(f"<tr><td>{html.escape(d)}</td><td>{html.escape(label)}</td>{''.join(cells)}</tr>")
+    return f'<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>'
 
 
 def _quality_hist(q: np.ndarray, title: str) -> str:
@@ -121,9 +133,11 @@ def build_report(quality_dir: str | Path, out: str | Path, *, metrics: dict | No
         raise FileNotFoundError(f"{qd}: values.parquet and episodes.parquet are required (run curate score)")
     ann = None
     if annotations:
-        from .bench import read_annotations
+        from .bench import load_annotations
 
-        ann = read_annotations(annotations)
+        ann, has_ds = load_annotations(annotations)
+        if not has_ds:  # a single-dataset file: match on episode_index alone
+            ann = [dict(a, dataset=None) for a in ann]
     catalog = None
     if ingest_dir and (Path(ingest_dir) / "episodes.parquet").exists():
         catalog = pl.read_parquet(Path(ingest_dir) / "episodes.parquet")
@@ -147,18 +161,10 @@ def build_report(quality_dir: str | Path, out: str | Path, *, metrics: dict | No
             segs = [] if segments is None else segments.filter(
                 (pl.col("dataset") == ds) & (pl.col("episode_key") == row["episode_key"])).to_dicts()
             gt = None
-            if ann is not None and typ != "unlabelled":
-                a = ann[ann["episode_index"] == row["episode_index"]]
-                if "dataset" in ann.columns and ann["dataset"].notna().any():
-                    a = a[a["dataset"] == ds]
-                if len(a):
-                    a0 = a.iloc[0]
-                    m = None if a0["m"] != a0["m"] or a0["m"] is None else int(a0["m"])
-                    n = None if a0["n"] != a0["n"] or a0["n"] is None else int(a0["n"])
-                    try:
-                        gt = gt_curve(a0["type"], m, n, int(a0["T"]))
-                    except ValueError:
-                        gt = None
+            if typ != "unlabelled":
+                a = _annotation(ann, ds, row["episode_index"])
+                if a is not None:
+                    gt = gt_curve(a["type"], a["m"], a["n"], int(a["T"]))
             std = v["value_std"].to_numpy() if "value_std" in v.columns else None
             title = f"{typ} · episode {row['episode_index']} · quality {row['quality']:.2f}"
             parts.append("<figure class='curve'>" + _img_tag(
@@ -186,20 +192,22 @@ def build_report(quality_dir: str | Path, out: str | Path, *, metrics: dict | No
     return out
 
 
+def _annotation(ann: list[dict] | None, ds: str, episode_index: int) -> dict | None:
+    for a in ann or []:
+        if int(a["episode_index"]) == int(episode_index) and a.get("dataset") in (None, ds):
+            return a
+    return None
+
+
 def _sample_episodes(e, ann, ds: str, k: int) -> list[tuple[str, dict]]:
     """Up to k episodes of each annotated type (expert, hesitation, retry); else best/worst."""
     rows = e.sort("episode_index").to_dicts()
-    if ann is None:
+    if not ann:
         by_q = sorted(rows, key=lambda r: r["quality"])
-        picks = by_q[:k] + by_q[-k:]
-        return [("unlabelled", r) for r in picks]
-    a = ann
-    if "dataset" in a.columns and a["dataset"].notna().any():
-        a = a[a["dataset"] == ds]
-    types = dict(zip(a["episode_index"].astype(int), a["type"]))
+        return [("unlabelled", r) for r in by_q[:k] + by_q[-k:]]
     out = []
     for typ in ("expert", "hesitation", "retry"):
-        cand = [r for r in rows if types.get(int(r["episode_index"])) == typ]
+        cand = [r for r in rows if (_annotation(ann, ds, r["episode_index"]) or {}).get("type") == typ]
         out += [(typ, r) for r in cand[:k]]
     return out
 
