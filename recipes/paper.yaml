@@ -27,7 +27,7 @@ sources:
     fps: 2.0
     splits: [train]
     min_reward: 5
-    view: left
+    droid_view: left
     embodiment: mixed
     holdout: {rule: uniform, fraction: 0.05}
   - name: robosuite              # self-collected LeRobot v3.0, 10 fps

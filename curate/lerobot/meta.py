@@ -4,7 +4,7 @@ Plain functions; tables are pyarrow. Nothing here decodes video or reads data pa
 rows except :func:`read_episode_rows`.
 
 Verified against the samples written by lerobot 0.3.3 (v2.1) and 0.4.4 (v3.0) in
-``/work/shared/samples``:
+``shared/samples`` (beside the repository):
 
 * ``meta/info.json``: ``codebase_version`` ('v2.1' / 'v3.0'), ``fps`` (int), ``chunks_size``,
   ``splits`` ``{"train": "0:8"}``, ``data_path`` / ``video_path`` templates, ``features``;

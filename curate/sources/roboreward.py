@@ -2,7 +2,7 @@
 
 Layout: ``{split}/metadata.jsonl`` with ``{"file_name": "<sub_dataset>/<episode>.mp4",
 "task", "reward": 1..5}`` per line, ``file_name`` relative to the split folder, and the
-video at ``{split}/{file_name}`` (verified on ``/work/shared/samples/roboreward``).
+video at ``{split}/{file_name}`` (verified on the RoboReward-layout sample in ``shared/samples``).
 
 * ``source_id`` = ``video_path`` = ``"{split}/{file_name}"`` (unique across splits).
 * ``labels``: ``reward`` (int), ``sub_dataset`` (first component of ``file_name``),

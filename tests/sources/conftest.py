@@ -7,7 +7,9 @@ from curate.sources import EpisodeRef, ListingError, SourceConfig, get_reader
 from tests.fixtures import (write_egodex, write_lerobot_v21, write_lerobot_v30, write_roboreward,
                             write_videofolder)
 
-SAMPLES = "/work/shared/samples"
+from tests.conftest import SAMPLES as _SAMPLES
+
+SAMPLES = str(_SAMPLES)
 
 
 def listing(cfg_or_root, fmt="lerobot", name="ds", **kw):

@@ -153,7 +153,8 @@ def test_streaming_is_lazy(videos):
 
 def test_sample_v30_sparse_equals_sequential():
     """The real lerobot 0.4.4 AV1 file (GOP 2, 8 episodes in one mp4)."""
-    p = "/work/shared/samples/lerobot-v3.0/videos/observation.images.agentview/chunk-000/file-000.mp4"
+    from tests.conftest import SAMPLES
+    p = str(SAMPLES / "lerobot-v3.0/videos/observation.images.agentview/chunk-000/file-000.mp4")
     for a, b, n in [(8.3, 15.8, 150), (61.5, 72.7, 224)]:
         kw = dict(target_fps=3, size=(96, 96), from_timestamp=a, to_timestamp=b, expected_frames=n, source_fps=20)
         seq = list(decode_resampled(p, mode="sequential", **kw))

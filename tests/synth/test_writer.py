@@ -10,7 +10,9 @@ from curate.lerobot._video import decode_frames
 from curate.lerobot.writer import LeRobotV3Writer, VideoRef
 from tests.lerobot_compat import lerobot_read
 
-SAMPLE = Path("/work/shared/samples/lerobot-v3.0")
+from tests.conftest import SAMPLES
+
+SAMPLE = SAMPLES / "lerobot-v3.0"
 KEY = "observation.images.front"
 FEATS = {"observation.state": {"dtype": "float32", "shape": [9], "names": None},
          "action": {"dtype": "float32", "shape": [7], "names": None}}
