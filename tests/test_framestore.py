@@ -26,3 +26,19 @@ def test_frame_store_round_trip_and_determinism(tmp_path):
     assert np.abs(frames.astype(int) - eps[2]["frames"]).mean() < 3  # JPEG q95
     cat = pq.read_table(a / "episodes.parquet").to_pylist()
     assert [r["frames_shard"] for r in cat] == ["synth-00000.tar", "synth-00000.tar", "synth-00001.tar"]
+
+
+def test_catalog_and_sample_match_their_schemas(tmp_path):
+    import json
+
+    import jsonschema
+
+    from curate.recipe import schema
+    from curate.stages.ingest import CATALOG_COLUMNS
+
+    cat_schema = schema("catalog.schema.json")
+    assert list(cat_schema["properties"]) == list(CATALOG_COLUMNS)
+    assert {c: p["arrow_type"] for c, p in cat_schema["properties"].items()} == CATALOG_COLUMNS
+    out = make_ingested(tmp_path, [{"frames": np.zeros((3, 16, 16, 3), np.uint8), "task": "t"}])
+    sample = next(iter_samples(next((out / "frames").glob("*.tar"))))
+    jsonschema.validate(json.loads(sample["json"]), schema("framestore.schema.json"))
