@@ -19,11 +19,11 @@ def holdout_mask(keys: Sequence[str], tasks: Sequence[str], durations: Sequence[
       hash of its key — stable when episodes are added or the listing order changes.
     * ``shortest_per_instruction``: per distinct instruction, the single shortest
       demonstration (ties broken by key), the paper's rule for RoboCOIN and EgoDex.
-    * ``none``: nothing is held out.
+    * ``none``: nothing is held out; ``all``: the whole source is an evaluation set.
     """
     n = len(keys)
-    if rule == "none":
-        return [False] * n
+    if rule in ("none", "all"):
+        return [rule == "all"] * n
     if rule == "uniform":
         return [stable_unit_float(k, seed) < fraction for k in keys]
     if rule == "shortest_per_instruction":

@@ -66,3 +66,15 @@ def test_shipped_recipes_validate():
     assert recipes, "recipes/ is empty"
     for p in recipes:
         rcp.load(p)
+
+
+def test_holdout_rules():
+    from curate.splits import holdout_mask
+
+    keys = [f"k{i}" for i in range(2000)]
+    m = holdout_mask(keys, ["t"] * 2000, [1.0] * 2000, "uniform", 0.05)
+    assert 0.03 < sum(m) / 2000 < 0.07
+    assert m == holdout_mask(list(reversed(keys)), ["t"] * 2000, [1.0] * 2000, "uniform", 0.05)[::-1]
+    assert holdout_mask(["a", "b", "c"], ["x", "x", "y"], [3.0, 2.0, 9.0], "shortest_per_instruction") == [False, True, True]
+    assert holdout_mask(["a", "b"], ["x", "y"], [1, 2], "all") == [True, True]
+    assert holdout_mask(["a", "b"], ["x", "y"], [1, 2], "none") == [False, False]
