@@ -240,6 +240,15 @@ def _prepare_output(stage: Stage, opts: RunOptions) -> None:
                 "pass --overwrite to replace it, or choose another output folder")
 
 
+def _remove_stale_temps(out: Path) -> None:
+    """Temporary files of a killed run (see :mod:`curate.atomic`); one run per folder at a time."""
+    for p in list(out.rglob(".*.tmp-*")):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
 def _load_done(stage: Stage) -> dict[str, UnitResult]:
     done = {}
     d = _ledger_dir(stage.out_dir, stage)
@@ -355,6 +364,7 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
     out = stage.out_dir
     out.mkdir(parents=True, exist_ok=True)
     _prepare_output(stage, opts)
+    _remove_stale_temps(out)
     plan = stage.plan()
     ids = [u.id for u in plan.units]
     if len(set(ids)) != len(ids):

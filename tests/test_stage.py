@@ -115,3 +115,14 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
             raise RuntimeError("killed")
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["x.bin"]
+
+
+def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path, ray_local):
+    out = tmp_path / "sq"
+    (out / "_ledger").mkdir(parents=True)
+    (out / "_ledger" / ".n000.json.tmp-999-deadbeef").write_text("{")
+    (out / "items").mkdir()
+    (out / "items" / ".n001.txt.tmp-999-deadbeef").write_text("par")
+    rep = run_stage(SquareStage(out, range(2)), RunOptions(quiet=True))
+    assert rep.exit_code == EXIT_OK
+    assert not list(out.rglob(".*.tmp-*"))
