@@ -29,6 +29,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--num-cpus", type=int, default=2)
+    ap.add_argument("--train-episodes", type=int, default=48, help="expert episodes generated for source 0")
+    ap.add_argument("--eval-episodes", type=int, default=24, help="expert/hesitation/retry episodes for source 1")
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
     import torch
@@ -45,23 +47,23 @@ def main() -> None:
     ov = list(a.overrides) + ([f"train.steps={a.steps}"] if a.steps else [])
     r = rcp.load(a.recipe, ov)
     times = {}
-    synth = (r.get("bench") or {}).get("synth") or {}
     for i, src in enumerate(r["sources"][:2]):
         p = Path(src["path"])
         if not (p / "meta" / "info.json").exists():
             t0 = time.time()
-            spec = synth.get(src["name"], {})
-            run_synth(p, episodes=int(spec.get("episodes", 48 if i == 0 else 24)), seed=int(spec.get("seed", i)),
-                      fps=int(spec.get("fps", 10)), resolution=tuple(spec.get("resolution", r["resolution"][::-1])),
-                      types=tuple(spec.get("types", ["expert"] if i == 0 else ["expert", "hesitation", "retry"])),
-                      codec="libx264")
+            run_synth(p, episodes=a.train_episodes if i == 0 else a.eval_episodes, seed=i, fps=int(src["fps"]),
+                      resolution=tuple(r["resolution"][::-1]),
+                      types=("expert",) if i == 0 else ("expert", "hesitation", "retry"), codec="libx264")
             times[f"synth_{src['name']}_s"] = round(time.time() - t0, 1)
-    init_ray(num_cpus=a.num_cpus)
-    t0 = time.time()
-    rep = run_stage(IngestStage(ingest_out_dir(r), r), RunOptions(quiet=True))
-    rep2 = run_stage(EncodeStage(encode_out_dir(r), r, ingest_out_dir(r)), RunOptions(quiet=True))
-    times["ingest_encode_s"] = round(time.time() - t0, 1)
-    print(rep.line(), "\n" + rep2.line(), file=sys.stderr)
+    windows = None
+    if not r["train"].get("encode_dir"):  # else: reuse shards encoded by another run (train.encode_dir/ingest_dir)
+        init_ray(num_cpus=a.num_cpus)
+        t0 = time.time()
+        rep = run_stage(IngestStage(ingest_out_dir(r), r), RunOptions(quiet=True))
+        rep2 = run_stage(EncodeStage(encode_out_dir(r), r, ingest_out_dir(r)), RunOptions(quiet=True))
+        times["ingest_encode_s"] = round(time.time() - t0, 1)
+        windows = rep2.summary.get("windows")
+        print(rep.line(), "\n" + rep2.line(), file=sys.stderr)
     out = train_out_dir(r)
     if not a.skip_train:
         t0 = time.time()
@@ -78,7 +80,7 @@ def main() -> None:
     report = {"metrics": res["metrics"], "linear_baseline": res["linear_baseline"], "times": times,
               "train_steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
               "final_value_loss_avg_last100": sum(x["value_loss"] for x in rows[-100:]) / len(rows[-100:]),
-              "windows": rep2.summary.get("windows"), "plot": str(out / "loss.png"),
+              "windows": windows, "plot": str(out / "loss.png"),
               "model": r["model"], "train": r["train"], "encode": r["encode"], "resolution": r["resolution"],
               "eval_stride": a.stride, "per_episode": res["per_episode"]}
     (out / "quality.json").write_text(json.dumps({**report, "curves": res["curves"]}, indent=1, default=float))

@@ -158,3 +158,17 @@ def test_progress_labels_and_unsuccessful(tmp_path, ray_local):
         assert np.allclose(m["values"], rewound_clip(m["anchor"], 10, per_frame, m["pattern"])[1], atol=1e-6)
     enc = {e["episode_key"]: e for e in pq.read_table(tmp_path / "encode" / "encoded.parquet").to_pylist()}
     assert enc["synth_000001"]["windows"] == 0 and "unsuccessful" in enc["synth_000001"]["skipped"]
+
+
+def test_samples_match_shard_schema(encoded):
+    import jsonschema
+
+    from curate.recipe import schema
+
+    root, _, _ = encoded
+    v = jsonschema.Draft202012Validator(schema("shard.schema.json"))
+    for s in _all(root):
+        v.validate(s["meta"])
+    enc = jsonschema.Draft202012Validator(schema("encode.schema.json"))
+    enc.validate(json.loads((root / "encode" / "vae" / "config.json").read_text()))
+    enc.validate(json.loads((root / "encode" / "text" / "encoder" / "config.json").read_text()))
