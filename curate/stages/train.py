@@ -241,14 +241,14 @@ def write_csv_and_plot(out: Path) -> Path | None:
         return None
     st = np.array([r["step"] for r in rows])
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for k in ("loss", "value_loss", "video_loss"):
+    for k, color in (("loss", "C0"), ("value_loss", "C3"), ("video_loss", "C2")):
         y = np.array([r[k] for r in rows], float)
         if np.all(y == 0):
             continue
-        ax[0].plot(st, y, alpha=0.3, lw=0.8)
+        ax[0].plot(st, y, alpha=0.25, lw=0.8, color=color)
         w = max(1, len(y) // 50)
         sm = np.convolve(y, np.ones(w) / w, mode="valid")
-        ax[0].plot(st[w - 1:], sm, label=k)
+        ax[0].plot(st[w - 1:], sm, label=f"{k} (moving avg {w})", color=color)
     ax[0].set_yscale("log")
     ax[0].set_xlabel("step")
     ax[0].legend()

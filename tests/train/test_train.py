@@ -78,10 +78,7 @@ def test_sigkill_and_resume_continue_the_same_loss_trajectory(encoded, tmp_path)
     out = tmp_path / "killed" / "train"
     assert [x["step"] for x in read_log(out / "log.jsonl")] == [1, 2, 3, 4, 5]
     assert json.loads((out / "latest.json").read_text())["step"] == 3
-    env.pop("CURATE_TRAIN_KILL_AT_STEP")
-    p = subprocess.run([sys.executable, "-m", "curate.cli", "train", str(rp), "-q"], env=env, cwd=REPO,
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
+    run_training(yaml.safe_load(rp.read_text()), quiet=True)  # resume (in-process: same code path)
     got = read_log(out / "log.jsonl")
     assert [x["step"] for x in got] == list(range(1, 9))
     for k in ("loss", "value_loss", "video_loss", "grad_norm", "lr"):
@@ -132,3 +129,31 @@ def test_ray_train_two_workers(encoded, tmp_path, ray_local):
     rows = read_log(tmp_path / "dp" / "train" / "log.jsonl")
     assert s["steps"] == 2 and [x["samples"] for x in rows] == [8, 16]
     assert (tmp_path / "dp" / "train" / "final" / "model.safetensors").exists()
+
+
+def test_checkpoint_scores_with_curate_score(encoded, tmp_path, ray_local):
+    """The final checkpoint + its recorded encoders work with the score stage (branch score)."""
+    import pyarrow.parquet as pq
+
+    from curate.stage import run_stage
+    from curate.stages.score import ScoreStage
+
+    root, _ = encoded
+    r = _recipe(encoded, tmp_path / "sc", steps=1, checkpoint_every=0)
+    run_training(r, quiet=True)
+    r["score"] = {"checkpoint": str(tmp_path / "sc" / "train" / "final"), "ingest": str(root / "ingest"),
+                  "stride": 2}
+    rep = run_stage(ScoreStage(tmp_path / "sc" / "quality", r))
+    assert rep.exit_code == 0, rep.line()
+    vals = pq.read_table(tmp_path / "sc" / "quality" / "values.parquet").to_pylist()
+    assert vals and all(np.isfinite(v["value"]) for v in vals)
+    # the validation hook (same engine) gives the same per-frame values for an episode
+    from curate.models.checkpoint import load_wvm
+    from curate.stages.train import run_validation
+
+    model = load_wvm(tmp_path / "sc" / "train" / "final")
+    r["train"]["ingest_dir"] = str(root / "ingest")
+    res = run_validation(r, model, tmp_path / "sc" / "train", 1, stride=2)
+    key = next(iter(res["curves"]))
+    got = [v["value"] for v in vals if v["episode_key"] == key]
+    assert np.allclose(got, res["curves"][key], atol=1e-5)
