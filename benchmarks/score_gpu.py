@@ -11,7 +11,9 @@ Runs the continuous-batching engine (``curate.value.inference.ScoringEngine``) o
 synthetic episodes, twice: ``model`` (pre-encoded window latents: the WVM alone) and
 ``full`` (the VAE window encoding included, as ``curate score`` runs). FLOPs per window
 are counted once with ``torch.utils.flop_counter.FlopCounterMode`` on one episode (matmuls,
-attention, convolutions); MFU = FLOPs/window × windows/s / peak (``--peak-tflops``; default
+attention, convolutions); ``--flops-only`` counts the WVM alone on a CPU (wvm-5b: 1185
+GFLOPs/window for the video stream at 256x256, about half of it the text cross-attention
+keys/values recomputed for every window). MFU = FLOPs/window × windows/s / peak (``--peak-tflops``; default
 989 for H100/H200 bf16 dense, none on CPU). Prints one json object.
 """
 from __future__ import annotations
@@ -85,6 +87,38 @@ def count_flops(model, vae, ep, cfg, device, encode):
     return fc.get_total_flops() / max(eng.stats.windows, 1)
 
 
+def flops_only(a) -> dict:
+    """WVM FLOPs per window at full width without building all layers: count 1- and 2-layer
+    models on the CPU and extrapolate linearly to the preset's depth (no VAE)."""
+    import dataclasses
+
+    from curate.value.inference import predict_chunks
+
+    base = get_wvm_config(a.config, video_init="scratch")
+    side = a.res // 16
+    res = {}
+    for L in (1, 2):
+        cfg = dataclasses.replace(base, video=dataclasses.replace(base.video, num_layers=L))
+        m = WVM(cfg).eval()
+        cur = torch.randn(1, 48, 1, side, side)
+        text = torch.randn(1, cfg.video.text_len, cfg.video.text_dim)
+        with torch.no_grad():
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as fc:
+                c = m.build_cache(cur, text, torch.full((1,), a.text_len))
+            video = fc.get_total_flops()
+            with FlopCounterMode(display=False) as fc:
+                predict_chunks(m, c, torch.zeros(1), torch.randn(1, 1, cfg.h), 1)
+            res[L] = (video, fc.get_total_flops())
+        del m
+    n = base.video.num_layers
+    v = res[1][0] + (n - 1) * (res[2][0] - res[1][0])
+    q = res[1][1] + (n - 1) * (res[2][1] - res[1][1])
+    return {"config": a.config, "res": a.res, "layers": n, "video_stream_gflops_per_window": round(v / 1e9, 2),
+            "value_stream_gflops_per_step_sample": round(q / 1e9, 3)}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="wvm-5b")
@@ -103,7 +137,12 @@ def main():
     ap.add_argument("--peak-tflops", type=float, default=None)
     ap.add_argument("--text-len", type=int, default=32, help="true text length of the synthetic instructions")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
+    ap.add_argument("--flops-only", action="store_true",
+                    help="only count WVM FLOPs/window (CPU, 1+2 layers extrapolated); no timing")
     a = ap.parse_args()
+    if a.flops_only:
+        print(json.dumps(flops_only(a), indent=2))
+        return
     if a.threads:
         torch.set_num_threads(a.threads)
     device = torch.device(a.device)
