@@ -171,13 +171,14 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mo
     extra = [f"encode.vae_mode={vae_mode}"] * bool(vae_mode) + [f"encode.window_stride={window_stride}"] * bool(window_stride)
     r = load_recipe(recipe, list(overrides) + extra, out=out, sources=sources, fps=fps, resolution=resolution)
     do_encode = r["encode"].get("enabled", True) if encode is None else encode
+    enc_stage = EncodeStage(encode_out_dir(r), r, ingest_out_dir(r)) if do_encode else None  # validates first
     start_ray(g)
     rep = _run(IngestStage(ingest_out_dir(r), r), g)
-    if not do_encode or (rep.stopped_early and g.strict):
+    if enc_stage is None or (rep.stopped_early and g.strict):
         finish(rep)
         return
     click.echo(rep.line(), err=True)
-    rep2 = _run(EncodeStage(encode_out_dir(r), r, ingest_out_dir(r)), g)
+    rep2 = _run(enc_stage, g)
     click.echo(rep2.line(), err=True)
     code = max(rep.exit_code, rep2.exit_code)
     if code:

@@ -88,6 +88,12 @@ class EncodeStage(Stage):
         self.labels = {s["name"]: (str(Path(s["path"]) / s["progress_labels"]) if s.get("progress_labels") else None)
                        for s in recipe["sources"]}
         self._planned: list[dict] = []
+        # checked here, before `curate ingest` does any work, not after it
+        if self.enc["vae_mode"] not in ("window", "episode"):
+            raise StageError(f"encode.vae_mode must be 'window' or 'episode', got {self.enc['vae_mode']!r}")
+        res = self.recipe.get("resolution") or []
+        if any(int(x) % 16 for x in res):
+            raise StageError(f"resolution {res}: the Wan VAE needs multiples of 16 (or pass --no-encode)")
 
     def config(self) -> dict:
         enc = {k: v for k, v in self.enc.items() if k not in ("gpus_per_worker", "cpus_per_worker", "max_workers")}
@@ -117,11 +123,6 @@ class EncodeStage(Stage):
         cat_path = self.ingest_dir / "episodes.parquet"
         if not cat_path.exists():
             raise StageError(f"{cat_path}: no ingest catalog; run `curate ingest` first")
-        if self.enc["vae_mode"] not in ("window", "episode"):
-            raise StageError(f"encode.vae_mode must be 'window' or 'episode', got {self.enc['vae_mode']!r}")
-        res = self.recipe.get("resolution") or []
-        if any(int(x) % 16 for x in res):
-            raise StageError(f"resolution {res}: the Wan VAE needs multiples of 16")
         cat = pq.read_table(cat_path).to_pylist()
         ok = [r for r in cat if r["status"] == "ok"]
         pools = set(self.enc["pools"])

@@ -44,6 +44,7 @@ def families(tmp_path_factory):
 
 def _recipe(tmp_path, sources, **extra) -> Path:
     r = {"output": str(tmp_path / "out"), "resolution": [32, 24], "ingest": {"episodes_per_shard": 2},
+         "encode": {"enabled": False},  # these test the catalog + frame store; tests/encode the shards
          "sources": sources, **extra}
     p = tmp_path / "recipe.yaml"
     p.write_text(yaml.safe_dump(r))
