@@ -1,0 +1,957 @@
+"""Cut LeRobot v3.0 datasets out of existing sources without re-encoding (``curate filter``).
+
+Vectorised throughout (numpy / pyarrow; no per-frame Python): a 10M-frame source is
+handled in seconds. Three pieces:
+
+* :func:`kept_runs` — runs of kept frames inside episodes (min length, optional tail
+  extension, merging) from a per-frame keep mask;
+* sources (:class:`LeRobotV30Source`, :class:`LeRobotV21Source`, :class:`VideoFileSource`)
+  — one interface over the families: per source episode its length, task, per video key
+  the source file and the episode's ``from_timestamp`` in it, and the per-frame data rows;
+* :func:`write_cut` — writes a LeRobot v3.0 dataset whose episodes are segments
+  ``[a, b)`` (source frames) of source episodes: data rows taken from the source with
+  ``index`` / ``episode_index`` / ``frame_index`` / ``timestamp`` / ``task_index``
+  rebuilt, video entries pointing into the source files (hard-linked, copied where the
+  filesystem refuses: ``from_timestamp = source from + a/fps``), ``meta/`` complete.
+
+Stats (``meta/stats.json`` and the per-episode ``stats/*`` columns) are recomputed over
+what was kept: numeric features exactly per episode (min/max/mean/std/count and the
+q01…q99 quantiles — for segments longer than :data:`QUANTILE_ROWS` frames the quantiles
+come from that many evenly spaced frames), the global ones aggregated from the episodes the way
+lerobot aggregates (count-weighted mean, pooled variance, min/max, count-weighted
+quantiles); ``timestamp``/``frame_index``/``index``/… in closed form. Video stats are
+**carried over** from the source episode (v3.0 ``stats/{key}/*``, v2.1
+``episodes_stats.jsonl``) with ``count`` set to the segment length; where the source
+has none (video files, or a source without them) they are computed by decoding up to
+:data:`VIDEO_STAT_FRAMES` evenly spaced kept frames per segment.
+"""
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+QKEYS = ("q01", "q10", "q50", "q90", "q99")
+STAT_KEYS = ("min", "max", "mean", "std", "count") + QKEYS
+QUANTILE_ROWS = 256  # per-episode quantiles from at most this many evenly spaced frames
+VIDEO_STAT_FRAMES = 8  # frames decoded per segment where the source carries no video stats
+NUMERIC = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32",
+           "uint64", "bool")
+
+
+class CutError(ValueError):
+    """A source or quality table that cannot be cut; the message says exactly what is wrong."""
+
+
+# ============================================================================ runs
+
+@dataclass
+class Runs:
+    """Segments ``[start, end)`` in row positions of the per-frame arrays given to
+    :func:`kept_runs`, plus a per-row weight (1 kept anchor, 0 tail extension)."""
+    start: np.ndarray
+    end: np.ndarray
+    episode: np.ndarray  # episode id (position) of each run
+    n_short: int = 0  # kept runs dropped for being shorter than min_run
+    short_frames: int = 0
+
+
+def kept_runs(episode: np.ndarray, keep: np.ndarray, ep_end: np.ndarray, min_run: int = 1,
+              extend: int = 0) -> Runs:
+    """Runs of consecutive kept rows within episodes.
+
+    ``episode``: episode id per row (rows of one episode contiguous, in frame order);
+    ``keep``: bool per row; ``ep_end``: per episode id, the row position one past its last
+    row. Runs shorter than ``min_run`` are dropped; then each run is extended by ``extend``
+    rows (never past its episode's end) and overlapping/adjacent runs of one episode merged.
+    """
+    keep = np.asarray(keep, bool)
+    n = len(keep)
+    if n == 0:
+        e = np.zeros(0, np.int64)
+        return Runs(e, e, e)
+    episode = np.asarray(episode)
+    new_ep = np.empty(n, bool)
+    new_ep[0] = True
+    new_ep[1:] = episode[1:] != episode[:-1]
+    prev_keep = np.empty(n, bool)
+    prev_keep[0] = False
+    prev_keep[1:] = keep[:-1]
+    starts = np.flatnonzero(keep & (~prev_keep | new_ep))
+    last = np.empty(n, bool)
+    last[-1] = True
+    last[:-1] = new_ep[1:]
+    next_keep = np.empty(n, bool)
+    next_keep[-1] = False
+    next_keep[:-1] = keep[1:]
+    ends = np.flatnonzero(keep & (~next_keep | last)) + 1
+    lengths = ends - starts
+    short = lengths < max(1, int(min_run))
+    n_short, short_frames = int(short.sum()), int(lengths[short].sum())
+    starts, ends = starts[~short], ends[~short]
+    eps = episode[starts].astype(np.int64) if len(starts) else np.zeros(0, np.int64)
+    if extend > 0 and len(starts):
+        ends = np.minimum(ends + int(extend), np.asarray(ep_end)[eps])
+        merge = np.zeros(len(starts), bool)  # run i merges into run i-1
+        merge[1:] = (eps[1:] == eps[:-1]) & (starts[1:] <= ends[:-1])
+        first = np.flatnonzero(~merge)
+        ends = np.maximum.reduceat(ends, first)
+        starts, eps = starts[first], eps[first]
+    return Runs(starts.astype(np.int64), ends.astype(np.int64), eps, n_short, short_frames)
+
+
+def expand_segments(seg_from: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For segments starting at ``seg_from`` with ``lengths``: (positions, segment id per
+    row, offset inside the segment per row), all of total length sum(lengths)."""
+    lengths = np.asarray(lengths, np.int64)
+    total = int(lengths.sum())
+    seg = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
+    row0 = np.zeros(len(lengths), np.int64)
+    if len(lengths):
+        row0[1:] = np.cumsum(lengths)[:-1]
+    off = np.arange(total, dtype=np.int64) - row0[seg]
+    return np.asarray(seg_from, np.int64)[seg] + off, seg, off
+
+
+# ============================================================================ files
+
+def link_or_copy(src: str | os.PathLike, dst: str | os.PathLike, allow_link: bool = True) -> str:
+    """Hard-link ``src`` to ``dst``; copy where the filesystem refuses. Returns 'linked'/'copied'."""
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if allow_link:
+        try:
+            os.link(src, dst)
+            return "linked"
+        except OSError:
+            pass
+    shutil.copyfile(src, dst)
+    return "copied"
+
+
+def _chunk_file(i, chunks_size: int):
+    return i // chunks_size, i % chunks_size
+
+
+# ============================================================================ sources
+
+@dataclass
+class VideoKey:
+    key: str
+    feature: dict  # the info.json feature entry (dtype video, shape, names, info)
+    files: list[str]  # absolute source paths; episodes refer to them by position
+    ep_file: np.ndarray  # per source episode: position in ``files``
+    ep_from: np.ndarray  # per source episode: from_timestamp of its frame 0 in that file
+    ep_stats: dict[str, np.ndarray] | None = None  # per source episode stats (carried over)
+
+
+@dataclass
+class CutSource:
+    """What :func:`write_cut` needs from any source family."""
+    name: str
+    family: str  # lerobot-v3.0 | lerobot-v2.1 | roboreward | videofolder | egodex
+    root: str
+    fps: int
+    robot_type: str | None
+    features: dict[str, dict]  # per-frame data features (no video, no default columns)
+    videos: list[VideoKey]
+    ep_index: np.ndarray  # source episode_index per source episode (-1 where the source has none)
+    ep_length: np.ndarray
+    ep_task: list[str]
+    ep_key: list[str] | None = None  # episode_key of each source episode (filled by the caller)
+    read_rows: Callable[[np.ndarray, np.ndarray], pa.Table] | None = None  # (src_ep, frame) -> data rows
+    info: dict = field(default_factory=dict)  # the source info.json (LeRobot) or {}
+    hf_schema_metadata: bytes | None = None
+    data_files: list[str] = field(default_factory=list)  # LeRobot v3.0 data files
+    ep_global_from: np.ndarray | None = None  # LeRobot v3.0: dataset_from_index per source episode
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.ep_length)
+
+
+def _read_json(p) -> dict:
+    with open(p, "rb") as f:
+        return json.loads(f.read().decode("utf-8"))
+
+
+def _data_features(info: dict) -> dict[str, dict]:
+    out = {}
+    for k, ft in info["features"].items():
+        if ft.get("dtype") in ("video", "image") or k in DEFAULT_COLUMNS:
+            continue
+        out[k] = {"dtype": ft["dtype"], "shape": list(ft.get("shape") or [1]), "names": ft.get("names")}
+    return out
+
+
+def _video_stats_from_table(t: pa.Table, key: str) -> dict[str, np.ndarray] | None:
+    cols = {s: f"stats/{key}/{s}" for s in STAT_KEYS}
+    if not all(c in t.column_names for s, c in cols.items() if s in ("min", "max", "mean", "std")):
+        return None
+    out = {}
+    for s, c in cols.items():
+        if c in t.column_names and s != "count":
+            out[s] = np.array(t.column(c).to_pylist(), np.float64).reshape(t.num_rows, 3, 1, 1)
+    return out
+
+
+def open_lerobot(root: str, name: str | None = None) -> CutSource:
+    from . import meta
+
+    info = meta.read_info(root)
+    v = meta.codebase_version(info)
+    if v == "v3.0":
+        return _open_v30(root, info, name)
+    return _open_v21(root, info, name)
+
+
+def _fps_int(fps, where: str) -> int:
+    f = float(fps)
+    if abs(f - round(f)) > 1e-6:
+        raise CutError(f"{where}: fps {f} is not an integer; LeRobot v3.0 stores an integer fps "
+                       "(a non-integer-rate source cannot be referenced without re-encoding)")
+    return int(round(f))
+
+
+def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
+    from . import meta
+
+    keys = meta.video_keys(info)
+    tabs = []
+    for f in meta.episode_files_v30(root):
+        names = pq.read_schema(f).names
+        cols = [c for c in names if not c.startswith("stats/") or any(c.startswith(f"stats/{k}/") for k in keys)]
+        tabs.append(pq.read_table(f, columns=cols))
+    ep = pa.concat_tables(tabs, promote_options="default")
+    ep = ep.sort_by("episode_index")
+    n = ep.num_rows
+    ep_index = ep.column("episode_index").to_numpy().astype(np.int64)
+    length = ep.column("length").to_numpy().astype(np.int64)
+    tasks = [t[0] if t else "" for t in ep.column("tasks").to_pylist()]
+    chunks_size = int(info.get("chunks_size", 1000))
+    videos = []
+    for k in keys:
+        ci = ep.column(f"videos/{k}/chunk_index").to_numpy().astype(np.int64)
+        fi = ep.column(f"videos/{k}/file_index").to_numpy().astype(np.int64)
+        fid = ci * chunks_size + fi
+        uniq, inv = np.unique(fid, return_inverse=True)
+        files = []
+        for u in uniq:
+            c, f = _chunk_file(int(u), chunks_size)
+            files.append(os.path.join(root, meta.format_path(info, "video_path", video_key=k, chunk_index=c,
+                                                             file_index=f, episode_index=0)))
+        videos.append(VideoKey(k, info["features"][k], files, inv.astype(np.int64),
+                               ep.column(f"videos/{k}/from_timestamp").to_numpy().astype(np.float64),
+                               _video_stats_from_table(ep, k)))
+    dfi = ep.column("dataset_from_index").to_numpy().astype(np.int64)
+    dti = ep.column("dataset_to_index").to_numpy().astype(np.int64)
+    bad = np.flatnonzero(dti - dfi != length)
+    if len(bad):
+        i = bad[0]
+        raise CutError(f"{root}: episode {ep_index[i]} has length {length[i]} but dataset_from/to_index "
+                       f"{dfi[i]}:{dti[i]}")
+    dc = ep.column("data/chunk_index").to_numpy().astype(np.int64)
+    df = ep.column("data/file_index").to_numpy().astype(np.int64)
+    data_ids = sorted(set((dc * chunks_size + df).tolist()))
+    data_files = []
+    for d in data_ids:
+        c, f = _chunk_file(d, chunks_size)
+        data_files.append(os.path.join(root, meta.format_path(info, "data_path", chunk_index=c, file_index=f,
+                                                              episode_chunk=c, episode_index=0)))
+    feats = _data_features(info)
+    hf_md = None
+    if data_files:
+        md = pq.read_schema(data_files[0]).metadata or {}
+        hf_md = md.get(b"huggingface")
+    state: dict[str, Any] = {}
+
+    def read_rows(src_ep: np.ndarray, frame: np.ndarray) -> pa.Table:
+        if "table" not in state:
+            cols = list(feats) + ["index", "episode_index", "frame_index"]
+            tabs = []
+            for p in data_files:
+                if not os.path.isfile(p):
+                    raise CutError(f"{p}: data parquet missing")
+                have = pq.read_schema(p).names
+                miss = [c for c in cols if c not in have]
+                if miss:
+                    raise CutError(f"{p}: missing columns {miss} declared in meta/info.json")
+                tabs.append(pq.read_table(p, columns=cols))
+            t = pa.concat_tables(tabs)
+            idx = t.column("index").to_numpy()
+            state["table"], state["inv"] = t, None
+            if not (len(idx) and idx[0] == 0 and len(idx) == idx[-1] + 1 and np.all(np.diff(idx) == 1)):
+                inv = np.full(int(idx.max()) + 1 if len(idx) else 0, -1, np.int64)
+                inv[idx] = np.arange(len(idx))
+                state["inv"] = inv
+        t, inv = state["table"], state["inv"]
+        pos = dfi[src_ep] + frame
+        if inv is not None:
+            if pos.max(initial=-1) >= len(inv):
+                raise CutError(f"{root}: data rows for global index {int(pos.max())} missing")
+            pos = inv[pos]
+            if (pos < 0).any():
+                raise CutError(f"{root}: data rows for some global indices are missing")
+        elif pos.max(initial=-1) >= t.num_rows:
+            raise CutError(f"{root}: data parquet holds {t.num_rows} rows, episodes need {int(pos.max()) + 1}")
+        out = t.take(pa.array(pos))
+        got_e = out.column("episode_index").to_numpy()
+        got_f = out.column("frame_index").to_numpy()
+        bad = np.flatnonzero((got_e != ep_index[src_ep]) | (got_f != frame))
+        if len(bad):
+            j = bad[0]
+            raise CutError(f"{root}: data row of global index {int(dfi[src_ep[j]] + frame[j])} is episode "
+                           f"{int(got_e[j])} frame {int(got_f[j])}, meta/episodes says episode "
+                           f"{int(ep_index[src_ep[j]])} frame {int(frame[j])}")
+        return out.select(list(feats))
+
+    return CutSource(name=name or Path(root).name, family="lerobot-v3.0", root=root,
+                     fps=_fps_int(info["fps"], info["_path"]), robot_type=info.get("robot_type"), features=feats,
+                     videos=videos, ep_index=ep_index, ep_length=length, ep_task=tasks, read_rows=read_rows,
+                     info=info, hf_schema_metadata=hf_md, data_files=data_files, ep_global_from=dfi)
+
+
+def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
+    from . import meta
+
+    rows = []
+    for n, obj in meta.read_episodes_v21(root):
+        if isinstance(obj, Exception):
+            raise CutError(str(obj))
+        rows.append(obj)
+    rows.sort(key=lambda r: r["episode_index"])
+    ep_index = np.array([r["episode_index"] for r in rows], np.int64)
+    length = np.array([r["length"] for r in rows], np.int64)
+    tasks = [(r.get("tasks") or [""])[0] for r in rows]
+    chunks_size = int(info.get("chunks_size", 1000))
+    stats_by_ep: dict[int, dict] = {}
+    sp = os.path.join(root, "meta", "episodes_stats.jsonl")
+    if os.path.isfile(sp):
+        for n, obj in meta.iter_jsonl(sp):
+            if isinstance(obj, dict) and "episode_index" in obj:
+                stats_by_ep[int(obj["episode_index"])] = obj.get("stats") or {}
+    videos = []
+    for k in meta.video_keys(info):
+        files = [os.path.join(root, meta.format_path(info, "video_path", episode_chunk=int(e) // chunks_size,
+                                                     video_key=k, episode_index=int(e))) for e in ep_index]
+        st = None
+        if stats_by_ep and all(k in stats_by_ep.get(int(e), {}) for e in ep_index):
+            st = {}
+            for s in ("min", "max", "mean", "std") + QKEYS:
+                if all(s in stats_by_ep[int(e)][k] for e in ep_index):
+                    st[s] = np.array([stats_by_ep[int(e)][k][s] for e in ep_index], np.float64).reshape(-1, 3, 1, 1)
+        videos.append(VideoKey(k, info["features"][k], files, np.arange(len(ep_index)),
+                               np.zeros(len(ep_index)), st))
+    feats = _data_features(info)
+    data_paths = [os.path.join(root, meta.format_path(info, "data_path", episode_chunk=int(e) // chunks_size,
+                                                      episode_index=int(e))) for e in ep_index]
+
+    def read_rows(src_ep: np.ndarray, frame: np.ndarray) -> pa.Table:
+        need = np.unique(src_ep)
+        tabs, offs = [], np.zeros(len(length), np.int64)
+        off = 0
+        cols = list(feats) + ["episode_index", "frame_index"]
+        for e in need:
+            p = data_paths[e]
+            if not os.path.isfile(p):
+                raise CutError(f"{p}: data parquet missing")
+            t = pq.read_table(p, columns=cols)
+            if t.num_rows != length[e]:
+                raise CutError(f"{p}: {t.num_rows} rows, meta/episodes.jsonl says length {length[e]}")
+            t = t.sort_by("frame_index")
+            tabs.append(t)
+            offs[e] = off
+            off += t.num_rows
+        t = pa.concat_tables(tabs, promote_options="permissive")
+        out = t.take(pa.array(offs[src_ep] + frame))
+        got_f = out.column("frame_index").to_numpy()
+        bad = np.flatnonzero(got_f != frame)
+        if len(bad):
+            j = bad[0]
+            raise CutError(f"{data_paths[src_ep[j]]}: frame_index is not 0..length-1 (row {int(frame[j])} "
+                           f"holds frame {int(got_f[j])})")
+        return out.select(list(feats))
+
+    return CutSource(name=name or Path(root).name, family="lerobot-v2.1", root=root,
+                     fps=_fps_int(info["fps"], info["_path"]), robot_type=info.get("robot_type"), features=feats,
+                     videos=videos, ep_index=ep_index, ep_length=length, ep_task=tasks, read_rows=read_rows, info=info)
+
+
+def probe_video_file(path: str) -> dict:
+    """Codec, pix_fmt, size, fps, frame count and start time of a video file (PyAV)."""
+    import av
+
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        fps = float(s.average_rate) if s.average_rate else None
+        start = float(s.start_time * s.time_base) if s.start_time is not None and s.time_base else 0.0
+        n = s.frames or None
+        return {"codec": s.codec_context.name, "pix_fmt": s.codec_context.pix_fmt or "yuv420p",
+                "width": s.codec_context.width, "height": s.codec_context.height, "fps": fps,
+                "frames": n, "start": start}
+
+
+def video_source(name: str, family: str, root: str, episodes: list[dict],
+                 frame_data: Callable[[dict], pa.Table | None] | None = None,
+                 video_key: str = "observation.images.main") -> CutSource:
+    """A source of plain video files (RoboReward, video folder, EgoDex): one episode per
+    file, frame k at k/fps. ``episodes``: dicts with ``video_path`` (relative to ``root``),
+    ``n_frames``, ``fps``, ``task``. Per-frame data: ``frame_data(ep)`` (a table with
+    ``frame_index`` and extra columns, e.g. EgoDex transforms) or timestamp-only rows."""
+    if not episodes:
+        raise CutError(f"{name}: no episodes")
+    probes = []
+    for e in episodes:
+        p = os.path.join(root, e["video_path"])
+        if not os.path.isfile(p):
+            raise CutError(f"{name}: video {p} does not exist")
+        probes.append(probe_video_file(p))
+    fps_set = sorted({round(float(e["fps"]), 6) for e in episodes})
+    if len(fps_set) > 1:
+        raise CutError(f"{name}: episodes have different fps {fps_set}; one LeRobot dataset has one fps "
+                       "(split the source, e.g. by sub-dataset)")
+    fps = _fps_int(fps_set[0], name)
+    sizes = sorted({(p["width"], p["height"]) for p in probes})
+    if len(sizes) > 1:
+        raise CutError(f"{name}: videos have different sizes {sizes}; one LeRobot video feature has one shape")
+    for e, p in zip(episodes, probes):
+        if abs(p["start"]) > 1e-6:
+            raise CutError(f"{name}: {e['video_path']} starts at {p['start']:.4f} s, not 0; lerobot's decoder maps "
+                           "timestamps to frame numbers from 0, so it cannot be referenced without re-muxing")
+    w, h = sizes[0]
+    p0 = probes[0]
+    feature = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+               "info": {"video.height": h, "video.width": w, "video.codec": p0["codec"],
+                        "video.pix_fmt": p0["pix_fmt"], "video.is_depth_map": False, "video.fps": fps,
+                        "video.channels": 3, "has_audio": False}}
+    n = len(episodes)
+    vk = VideoKey(video_key, feature, [os.path.join(root, e["video_path"]) for e in episodes],
+                  np.arange(n), np.zeros(n), None)
+    length = np.array([int(e["n_frames"]) for e in episodes], np.int64)
+    feats: dict[str, dict] = {}
+    tables: list[pa.Table | None] = [None] * n
+    if frame_data is not None:
+        for i, e in enumerate(episodes):
+            t = frame_data(e)
+            if t is None:
+                continue
+            if "frame_index" in t.column_names:
+                t = t.sort_by("frame_index")
+            if t.num_rows != length[i]:
+                raise CutError(f"{name}: {e['video_path']}: per-frame data has {t.num_rows} rows, "
+                               f"video has {length[i]} frames")
+            ren = {}
+            for c in t.column_names:
+                if c == "frame_index":
+                    continue
+                nm = "observation." + c.replace("/", ".")
+                typ = t.schema.field(c).type
+                if pa.types.is_fixed_size_list(typ):
+                    ft = {"dtype": str(typ.value_type).replace("float", "float32") if str(typ.value_type) == "float"
+                          else str(typ.value_type), "shape": [typ.list_size], "names": None}
+                else:
+                    ft = {"dtype": "float32" if str(typ) == "float" else str(typ), "shape": [1], "names": None}
+                ft["dtype"] = {"double": "float64", "float": "float32"}.get(ft["dtype"], ft["dtype"])
+                if nm in feats and feats[nm] != ft:
+                    raise CutError(f"{name}: per-frame column {c} differs in type between episodes")
+                feats[nm] = ft
+                ren[c] = nm
+            tables[i] = t.select(list(ren)).rename_columns(list(ren.values()))
+        missing = [episodes[i]["video_path"] for i in range(n) if tables[i] is None or
+                   set(tables[i].column_names) != set(feats)]
+        if feats and missing:
+            raise CutError(f"{name}: per-frame data missing or different for {missing[:5]}")
+
+    def read_rows(src_ep: np.ndarray, frame: np.ndarray) -> pa.Table:
+        if not feats:
+            return pa.table({})
+        offs = np.zeros(n, np.int64)
+        need = np.unique(src_ep)
+        parts, off = [], 0
+        for e in need:
+            offs[e] = off
+            off += tables[e].num_rows
+            parts.append(tables[e].select(list(feats)))
+        return pa.concat_tables(parts).take(pa.array(offs[src_ep] + frame))
+
+    return CutSource(name=name, family=family, root=root, fps=fps, robot_type=None, features=feats, videos=[vk],
+                     ep_index=np.full(n, -1, np.int64), ep_length=length, ep_task=[e["task"] for e in episodes],
+                     read_rows=read_rows)
+
+
+# ============================================================================ stats
+
+def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-segment stats of x [M, D] (rows of segment i: starts[i]:starts[i]+lengths[i]).
+    Returns arrays [S, D]; quantiles exact for segments up to QUANTILE_ROWS rows, else from
+    QUANTILE_ROWS evenly spaced rows."""
+    S, D = len(starts), x.shape[1]
+    xt = np.ascontiguousarray(x.T)  # [D, M]: reduceat over contiguous rows
+    out = {k: np.empty((S, D)) for k in ("min", "max", "mean", "std") + QKEYS}
+    cnt = lengths.astype(np.float64)
+    for d in range(D):
+        v = xt[d]
+        vf = v.astype(np.float64)
+        out["min"][:, d] = np.minimum.reduceat(vf, starts)
+        out["max"][:, d] = np.maximum.reduceat(vf, starts)
+        s1 = np.add.reduceat(vf, starts)
+        mean = s1 / cnt
+        s2 = np.add.reduceat((vf - mean[seg]) ** 2, starts)
+        out["mean"][:, d] = mean
+        out["std"][:, d] = np.sqrt(np.maximum(s2 / cnt, 0))
+    # quantiles: sample at most QUANTILE_ROWS rows per segment, sort within segments with one
+    # float64 sort of (segment id + value scaled into [0, 0.5]), linear interpolation like np.quantile
+    m = np.minimum(lengths, QUANTILE_ROWS)
+    pos, sseg, off = expand_segments(np.zeros(S, np.int64), m)
+    src_rows = starts[sseg] + np.where(lengths[sseg] > QUANTILE_ROWS,
+                                       (off * (lengths[sseg] - 1)) // np.maximum(m[sseg] - 1, 1), off)
+    base = np.zeros(S, np.int64)
+    base[1:] = np.cumsum(m)[:-1]
+    for d in range(D):
+        v = xt[d][src_rows].astype(np.float64)
+        lo, hi = v.min(), v.max()
+        scale = (hi - lo) if hi > lo else 1.0
+        key = sseg + (v - lo) / scale * 0.5
+        key.sort()
+        vs = (key - sseg) * 2 * scale + lo  # sseg is non-decreasing: row i of the sorted key is still in sseg[i]
+        for qk, q in zip(QKEYS, QUANTILES):
+            p = q * (m - 1)
+            i0 = np.floor(p).astype(np.int64)
+            i1 = np.minimum(i0 + 1, m - 1)
+            fr = p - i0
+            out[qk][:, d] = vs[base + i0] * (1 - fr) + vs[base + i1] * fr
+    for qk in QKEYS:  # the recovered values carry float64 rounding: keep them inside [min, max]
+        np.clip(out[qk], out["min"], out["max"], out=out[qk])
+    out["count"] = lengths.astype(np.int64)[:, None]
+    return out
+
+
+def _closed_form_stats(lengths: np.ndarray, offset: np.ndarray, scale: float) -> dict[str, np.ndarray]:
+    """Stats of offset + scale * arange(n) per segment (frame_index, timestamp, index)."""
+    n = lengths.astype(np.float64)
+    out = {"min": offset.astype(np.float64), "max": offset + scale * (n - 1), "mean": offset + scale * (n - 1) / 2,
+           "std": scale * np.sqrt((n * n - 1) / 12.0)}
+    for qk, q in zip(QKEYS, QUANTILES):
+        out[qk] = offset + scale * q * (n - 1)
+    out = {k: v[:, None] for k, v in out.items()}
+    out["count"] = lengths.astype(np.int64)[:, None]
+    return out
+
+
+def aggregate(stats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """lerobot-style aggregation of per-episode stats arrays [S, ...] into one."""
+    cnt = stats["count"].reshape(-1).astype(np.float64)
+    tot = cnt.sum()
+    w = (cnt / tot).reshape((-1,) + (1,) * (stats["mean"].ndim - 1))
+    mean = (stats["mean"] * w).sum(0)
+    var = ((stats["std"] ** 2 + (stats["mean"] - mean) ** 2) * w).sum(0)
+    out = {"min": stats["min"].min(0), "max": stats["max"].max(0), "mean": mean, "std": np.sqrt(np.maximum(var, 0)),
+           "count": np.array([int(tot)], np.int64)}
+    for qk in QKEYS:
+        if qk in stats:
+            out[qk] = (stats[qk] * w).sum(0)
+    return out
+
+
+def _column_matrix(col: pa.ChunkedArray | pa.Array, shape: list[int], n: int) -> np.ndarray:
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    typ = col.type
+    if pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ) or pa.types.is_large_list(typ):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(n, -1)
+    return col.to_numpy(zero_copy_only=False).reshape(n, 1)
+
+
+def _decode_video_stats(path: str, from_ts: np.ndarray, lengths: np.ndarray, fps: int) -> dict[str, np.ndarray]:
+    """Per-segment image stats from up to VIDEO_STAT_FRAMES evenly spaced frames (PyAV, one pass)."""
+    import av
+
+    from .writer import image_stats
+
+    want: dict[int, list[int]] = {}
+    for s, (f0, n) in enumerate(zip(from_ts, lengths)):
+        k = min(int(n), VIDEO_STAT_FRAMES)
+        first = int(round(f0 * fps))
+        for j in np.unique(np.linspace(0, n - 1, k).round().astype(int)):
+            want.setdefault(first + int(j), []).append(s)
+    frames: dict[int, list] = {s: [] for s in range(len(lengths))}
+    last = max(want) if want else -1
+    with av.open(path) as c:
+        st = c.streams.video[0]
+        st.thread_type = "AUTO"
+        for i, fr in enumerate(c.decode(st)):
+            if i > last:
+                break
+            if i in want:
+                img = fr.to_ndarray(format="rgb24")
+                for s in want[i]:
+                    frames[s].append(img)
+    per = []
+    for s in range(len(lengths)):
+        if not frames[s]:
+            raise CutError(f"{path}: no frames decoded for a segment at {from_ts[s]:.3f} s")
+        per.append(image_stats(np.stack(frames[s])))
+    out = {k: np.stack([p[k] for p in per]) for k in ("min", "max", "mean", "std") + QKEYS}
+    return out
+
+
+# ============================================================================ writing
+
+def _hf_feature(ft: dict) -> dict:
+    shape = list(ft["shape"])
+    if shape == [1]:
+        return {"dtype": ft["dtype"], "_type": "Value"}
+    inner: dict = {"dtype": ft["dtype"], "_type": "Value"}
+    for s in reversed(shape):
+        inner = {"feature": inner, "length": s, "_type": "List"}
+    return inner
+
+
+_ARROW = {"float16": pa.float16(), "float32": pa.float32(), "float64": pa.float64(), "int8": pa.int8(),
+          "int16": pa.int16(), "int32": pa.int32(), "int64": pa.int64(), "uint8": pa.uint8(), "bool": pa.bool_(),
+          "string": pa.string()}
+
+
+def _arrow_type(ft: dict) -> pa.DataType:
+    t = _ARROW.get(ft["dtype"], pa.float32())
+    shape = list(ft["shape"])
+    if shape == [1]:
+        return t
+    for s in reversed(shape):
+        t = pa.list_(t, s)
+    return t
+
+
+def _list_array(values: np.ndarray) -> pa.Array:
+    """[S, a, b, ...] numpy -> nested pa.list_ arrays (variable-size lists, as lerobot writes)."""
+    values = np.asarray(values)
+    S = values.shape[0]
+    inner_shape = values.shape[1:]
+    arr: pa.Array = pa.array(values.reshape(-1))
+    n = arr.__len__()
+    for size in reversed(inner_shape):
+        n_lists = n // size
+        arr = pa.ListArray.from_arrays(pa.array(np.arange(0, n + 1, size, dtype=np.int32)), arr)
+        n = n_lists
+    assert n == S
+    return arr
+
+
+@dataclass
+class CutResult:
+    root: str
+    episodes: int
+    frames: int
+    tasks: int
+    data_files: int
+    video_files: dict
+    bytes_linked: int = 0
+    bytes_copied: int = 0
+    bytes_reencoded: int = 0
+    files_linked: int = 0
+    files_copied: int = 0
+
+
+def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
+              *, row_weight: np.ndarray | None = None, row_progress: np.ndarray | None = None,
+              chunks_size: int = 1000, data_files_size_in_mb: float = 100, video_files_size_in_mb: float = 200,
+              allow_link: bool = True, provenance: dict | None = None) -> CutResult:
+    """Write the LeRobot v3.0 dataset of segments ``[seg_a, seg_b)`` of source episodes
+    ``seg_ep`` (positions into ``src``'s episode arrays) under ``root`` (must not exist;
+    the caller makes the whole output atomic). ``row_weight`` / ``row_progress``: per
+    output row (segment order), written as ``sample_weights.parquet`` /
+    ``wvm_progress.parquet`` (+ ``sarm_progress.parquet``, the name lerobot looks for)."""
+    root = Path(root)
+    seg_ep = np.asarray(seg_ep, np.int64)
+    seg_a = np.asarray(seg_a, np.int64)
+    seg_b = np.asarray(seg_b, np.int64)
+    S = len(seg_ep)
+    if S == 0:
+        raise CutError(f"{src.name}: nothing kept — no episode to write")
+    lengths = seg_b - seg_a
+    if (lengths <= 0).any() or (seg_b > src.ep_length[seg_ep]).any() or (seg_a < 0).any():
+        raise CutError(f"{src.name}: segment outside its episode")
+    fps = src.fps
+    M = int(lengths.sum())
+    ep_from = np.zeros(S, np.int64)
+    ep_from[1:] = np.cumsum(lengths)[:-1]
+    src_frame_pos, row_seg, row_off = expand_segments(seg_a, lengths)  # source frame number per row
+    src_ep_row = seg_ep[row_seg]
+
+    # ---- tasks (compact, in order of first use)
+    task_str = np.array(src.ep_task, dtype=object)[seg_ep]
+    uniq_tasks, first = np.unique(task_str.astype(str), return_index=True)
+    order = np.argsort(first)
+    tasks = [str(uniq_tasks[i]) for i in order]
+    tindex = {t: i for i, t in enumerate(tasks)}
+    seg_task = np.array([tindex[str(t)] for t in task_str], np.int64)
+
+    # ---- data rows
+    data = src.read_rows(src_ep_row, src_frame_pos) if src.features else pa.table({})
+    if data.num_rows not in (0, M) or (src.features and data.num_rows != M):
+        raise CutError(f"{src.name}: read {data.num_rows} data rows, expected {M}")
+    frame_index = row_off
+    default = {"timestamp": pa.array((frame_index / fps).astype(np.float32)),
+               "frame_index": pa.array(frame_index), "episode_index": pa.array(row_seg),
+               "index": pa.array(np.arange(M, dtype=np.int64)), "task_index": pa.array(seg_task[row_seg])}
+    feats = dict(src.features)
+    cols, fields = [], []
+    for k, ft in feats.items():
+        c = data.column(k)
+        want = _arrow_type(ft)
+        if c.type != want:
+            try:
+                c = c.cast(want)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                pass
+        cols.append(c)
+        fields.append(pa.field(k, c.type))
+    for k in DEFAULT_COLUMNS:
+        cols.append(default[k])
+        fields.append(pa.field(k, default[k].type))
+    all_feats = {**feats, **DEFAULT_FEATURES}
+    if src.hf_schema_metadata is not None:
+        hf = src.hf_schema_metadata
+    else:
+        hff = {k: _hf_feature(v) for k, v in all_feats.items()}
+        fp = hashlib.sha256(json.dumps(hff, sort_keys=True).encode()).hexdigest()[:16]
+        hf = json.dumps({"info": {"features": hff}, "fingerprint": fp}).encode()
+    schema = pa.schema(fields, metadata={b"huggingface": hf})
+    table = pa.Table.from_arrays(cols, schema=schema)
+
+    # data files: roll over at data_files_size_in_mb, only on episode boundaries
+    row_bytes = max(table.nbytes / max(M, 1), 1.0)
+    limit = data_files_size_in_mb * 1024 * 1024
+    seg_file = (ep_from * row_bytes // limit).astype(np.int64)
+    seg_file = np.unique(seg_file, return_inverse=True)[1].astype(np.int64)  # 0..F-1 without gaps
+    n_data_files = int(seg_file.max()) + 1
+    file_first_seg = np.searchsorted(seg_file, np.arange(n_data_files + 1))
+    for f in range(n_data_files):
+        r0 = int(ep_from[file_first_seg[f]])
+        r1 = M if f == n_data_files - 1 else int(ep_from[file_first_seg[f + 1]])
+        c, fi = _chunk_file(f, chunks_size)
+        p = root / DATA_PATH.format(chunk_index=c, file_index=fi)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        part = table.slice(r0, r1 - r0)
+        # one row group per episode would mirror lerobot; row groups of ~100k rows keep files lean
+        pq.write_table(part, p, compression="snappy", row_group_size=max(1, min(part.num_rows, 131072)))
+
+    # ---- videos: link each referenced source file once (renumbered per key)
+    res = CutResult(str(root), S, M, len(tasks), n_data_files, {})
+    ep_cols: dict[str, Any] = {
+        "episode_index": pa.array(np.arange(S, dtype=np.int64)),
+        "tasks": pa.ListArray.from_arrays(pa.array(np.arange(S + 1, dtype=np.int32)),
+                                          pa.array([tasks[t] for t in seg_task], pa.string())),
+        "length": pa.array(lengths),
+        "data/chunk_index": pa.array(seg_file // chunks_size),
+        "data/file_index": pa.array(seg_file % chunks_size),
+        "dataset_from_index": pa.array(ep_from),
+        "dataset_to_index": pa.array(ep_from + lengths),
+    }
+    stats_per: dict[str, dict[str, np.ndarray]] = {}
+    features_json: dict[str, dict] = {}
+    for vk in src.videos:
+        src_file = vk.ep_file[seg_ep]
+        used, out_id = np.unique(src_file, return_inverse=True)
+        # number output files in order of first use
+        first_use = np.full(len(used), S, np.int64)
+        np.minimum.at(first_use, out_id, np.arange(S))
+        rank = np.empty(len(used), np.int64)
+        rank[np.argsort(first_use, kind="stable")] = np.arange(len(used))
+        out_file = rank[out_id]
+        for u, r in zip(used, rank):
+            c, fi = _chunk_file(int(r), chunks_size)
+            dst = root / VIDEO_PATH.format(video_key=vk.key, chunk_index=c, file_index=fi)
+            s = vk.files[int(u)]
+            if not os.path.isfile(s):
+                raise CutError(f"{src.name}: video {s} does not exist")
+            how = link_or_copy(s, dst, allow_link)
+            size = os.path.getsize(s)
+            if how == "linked":
+                res.bytes_linked += size
+                res.files_linked += 1
+            else:
+                res.bytes_copied += size
+                res.files_copied += 1
+        res.video_files[vk.key] = len(used)
+        frm = vk.ep_from[seg_ep] + seg_a / fps
+        to = vk.ep_from[seg_ep] + seg_b / fps
+        ep_cols[f"videos/{vk.key}/chunk_index"] = pa.array(out_file // chunks_size)
+        ep_cols[f"videos/{vk.key}/file_index"] = pa.array(out_file % chunks_size)
+        ep_cols[f"videos/{vk.key}/from_timestamp"] = pa.array(frm)
+        ep_cols[f"videos/{vk.key}/to_timestamp"] = pa.array(to)
+        if vk.ep_stats is not None and all(k in vk.ep_stats for k in ("min", "max", "mean", "std")):
+            st = {k: v[seg_ep] for k, v in vk.ep_stats.items()}
+        else:
+            st = {k: np.empty((S, 3, 1, 1)) for k in ("min", "max", "mean", "std") + QKEYS}
+            for u in np.unique(src_file):
+                sel = np.flatnonzero(src_file == u)
+                d = _decode_video_stats(vk.files[int(u)], frm[sel], lengths[sel], fps)
+                for k in st:
+                    st[k][sel] = d[k]
+        st["count"] = lengths[:, None].astype(np.int64)
+        stats_per[vk.key] = st
+        ft = json.loads(json.dumps(vk.feature))
+        ft.setdefault("info", {})["video.fps"] = fps
+        features_json[vk.key] = ft
+
+    # ---- per-episode stats of the data features
+    for k, ft in feats.items():
+        if ft["dtype"] not in NUMERIC:
+            continue
+        x = _column_matrix(table.column(k), ft["shape"], M)
+        if x.dtype == np.bool_:
+            x = x.astype(np.float64)
+        stats_per[k] = _segment_stats(x, ep_from, lengths, row_seg)
+        if ft["dtype"].startswith(("int", "uint")):
+            stats_per[k]["min"] = stats_per[k]["min"].astype(np.int64)
+            stats_per[k]["max"] = stats_per[k]["max"].astype(np.int64)
+    stats_per["timestamp"] = _closed_form_stats(lengths, np.zeros(S), 1.0 / fps)
+    stats_per["frame_index"] = _closed_form_stats(lengths, np.zeros(S), 1.0)
+    stats_per["episode_index"] = _closed_form_stats(np.ones(S, np.int64), np.arange(S, dtype=np.float64), 0.0)
+    stats_per["episode_index"]["std"][:] = 0
+    stats_per["episode_index"]["count"] = lengths[:, None].astype(np.int64)
+    stats_per["index"] = _closed_form_stats(lengths, ep_from.astype(np.float64), 1.0)
+    ti = seg_task.astype(np.float64)
+    stats_per["task_index"] = {"min": ti[:, None], "max": ti[:, None], "mean": ti[:, None],
+                               "std": np.zeros((S, 1)), "count": lengths[:, None].astype(np.int64),
+                               **{q: ti[:, None] for q in QKEYS}}
+    for k in ("frame_index", "episode_index", "index", "task_index"):
+        for s in ("min", "max"):
+            stats_per[k][s] = np.round(stats_per[k][s]).astype(np.int64)
+    order_keys = [v.key for v in src.videos] + [k for k in all_feats if k in stats_per]
+    for k in order_keys:
+        st = stats_per[k]
+        for s in STAT_KEYS:
+            if s in st:
+                ep_cols[f"stats/{k}/{s}"] = _list_array(st[s])
+    ep_cols["meta/episodes/chunk_index"] = pa.array(np.zeros(S, np.int64))
+    ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(S, np.int64))
+    ep_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(ep_cols), ep_path, compression="snappy")
+
+    # ---- tasks.parquet (task string as the pandas index, like lerobot writes it)
+    tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
+                   "__index_level_0__": pa.array(tasks, pa.large_string())})
+    pandas_md = {"index_columns": ["__index_level_0__"], "column_indexes": [{"name": None, "field_name": None,
+                 "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+                 "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                              "numpy_type": "int64", "metadata": None},
+                             {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
+                              "numpy_type": "object", "metadata": None}],
+                 "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
+                 "pandas_version": "2.2.3"}
+    pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_md).encode()}),
+                   root / "meta" / "tasks.parquet")
+
+    # ---- stats.json
+    stats_json = {}
+    for k in order_keys:
+        agg = aggregate(stats_per[k])
+        if k in feats and feats[k]["dtype"].startswith(("int", "uint")) or k in DEFAULT_COLUMNS[1:]:
+            agg["min"], agg["max"] = agg["min"].astype(np.int64), agg["max"].astype(np.int64)
+        stats_json[k] = {s: np.asarray(v).tolist() for s, v in agg.items()}
+    (root / "meta" / "stats.json").write_text(json.dumps(stats_json, indent=4))
+
+    # ---- info.json
+    features_json.update({k: {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v.get("names")}
+                          for k, v in all_feats.items()})
+    src_feats = (src.info or {}).get("features", {})
+    for k in all_feats:  # keep the source's own description of its features (names etc.)
+        if k in src_feats and src_feats[k].get("dtype") == all_feats[k]["dtype"]:
+            features_json[k] = {kk: vv for kk, vv in src_feats[k].items()}
+    order = [v.key for v in src.videos] + list(feats) + list(DEFAULT_COLUMNS)
+    features_json = {k: features_json[k] for k in order}
+    info = {"codebase_version": CODEBASE_VERSION, "robot_type": src.robot_type, "total_episodes": S,
+            "total_frames": M, "total_tasks": len(tasks), "chunks_size": chunks_size,
+            "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
+            "fps": fps, "splits": {"train": f"0:{S}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if src.videos else None, "features": features_json}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+
+    # ---- sidecars keyed by the output's global index
+    write_sidecars(root, np.arange(M, dtype=np.int64), row_seg, frame_index, row_progress, row_weight, provenance)
+    return res
+
+
+def write_sidecars(root: Path, index: np.ndarray, episode_index: np.ndarray, frame_index: np.ndarray,
+                   progress: np.ndarray | None, weight: np.ndarray | None, provenance: dict | None = None) -> list[str]:
+    """``wvm_progress.parquet`` (index, episode_index, frame_index, progress_sparse,
+    progress_dense; the same file hard-linked as ``sarm_progress.parquet``, the path
+    lerobot's RA-BC weighting reads by default) and ``sample_weights.parquet`` (index,
+    weight: lerobot's static sample weighting). WVM has one value head: the sparse and
+    dense columns hold the same per-frame value, so either ``head_mode`` works."""
+    md = {b"curate.sidecar": b"1"}
+    if provenance:
+        md[b"curate.provenance"] = json.dumps(provenance, sort_keys=True, default=str).encode()
+        md[b"reward_model_path"] = str(provenance.get("model", "curate-wvm")).encode()
+    out = []
+    if progress is not None:
+        p = np.asarray(progress, np.float32)
+        t = pa.table({"index": pa.array(index, pa.int64()), "episode_index": pa.array(episode_index, pa.int64()),
+                      "frame_index": pa.array(frame_index, pa.int64()), "progress_sparse": pa.array(p),
+                      "progress_dense": pa.array(p)}).replace_schema_metadata(md)
+        pq.write_table(t, root / "wvm_progress.parquet")
+        link_or_copy(root / "wvm_progress.parquet", root / "sarm_progress.parquet")
+        out += ["wvm_progress.parquet", "sarm_progress.parquet"]
+    if weight is not None:
+        t = pa.table({"index": pa.array(index, pa.int64()),
+                      "weight": pa.array(np.asarray(weight, np.float32))}).replace_schema_metadata(md)
+        pq.write_table(t, root / "sample_weights.parquet")
+        out.append("sample_weights.parquet")
+    return out
+
+
+def link_tree(src_root: str, dst_root: Path, allow_link: bool = True, copy_dirs: tuple[str, ...] = ("meta",)) -> dict:
+    """``--mode weights`` on a LeRobot v3.0 source: the dataset unchanged — data and video
+    files hard-linked (copied where refused), ``meta/`` copied (small, and never shared with
+    the source). Returns byte counts."""
+    out = {"bytes_linked": 0, "bytes_copied": 0, "files_linked": 0, "files_copied": 0}
+    for dirpath, dirnames, filenames in os.walk(src_root):
+        rel = os.path.relpath(dirpath, src_root)
+        top = rel.split(os.sep)[0]
+        if rel == "." :
+            dirnames[:] = [d for d in dirnames if d in ("meta", "data", "videos")]
+            continue
+        for f in filenames:
+            s = os.path.join(dirpath, f)
+            d = dst_root / rel / f
+            if top in copy_dirs:
+                d.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(s, d)
+                how = "copied_meta"
+            else:
+                how = link_or_copy(s, d, allow_link)
+            size = os.path.getsize(s)
+            if how == "linked":
+                out["bytes_linked"] += size
+                out["files_linked"] += 1
+            elif how == "copied":
+                out["bytes_copied"] += size
+                out["files_copied"] += 1
+    return out

@@ -1,0 +1,76 @@
+"""Open a filtered dataset with the real lerobot (separate environment, subprocess).
+
+The interpreter: ``$CURATE_LEROBOT_PYTHON``, else ``<repo>/.venv-lerobot/bin/python`` (CI),
+else ``/work/venv-lerobot/bin/python`` (this workstation). Tests skip, with the reason,
+only when none exists.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def lerobot_python() -> Path | None:
+    cands = [os.environ.get("CURATE_LEROBOT_PYTHON"), str(REPO / ".venv-lerobot" / "bin" / "python"),
+             "/work/venv-lerobot/bin/python"]
+    for c in cands:
+        if c and Path(c).exists():
+            return Path(c)
+    return None
+
+
+# For every probe: the item LeRobotDataset returns for the output index, and the source
+# frame decoded by lerobot's own decode_video_frames (same backend, same tolerance) from
+# the source video at the source timestamp. Returns max |difference| per probe.
+_SCRIPT = r"""
+import json, sys
+import numpy as np
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.video_utils import decode_video_frames
+root, spec_path, out_path = sys.argv[1], sys.argv[2], sys.argv[3]
+spec = json.load(open(spec_path))
+ds = LeRobotDataset("local/filtered", root=root)
+res = {"len": len(ds), "num_episodes": ds.num_episodes, "fps": ds.fps, "items": []}
+for p in spec["probes"]:
+    item = ds[p["index"]]
+    r = {"index": int(item["index"]), "episode_index": int(item["episode_index"]),
+         "frame_index": int(item["frame_index"]), "timestamp": float(item["timestamp"]), "task": item["task"],
+         "diff": {}}
+    for key, (src, ts) in p["videos"].items():
+        ref = decode_video_frames(src, [ts], ds.tolerance_s, ds.video_backend).squeeze(0)
+        got = item[key]
+        r["diff"][key] = float((got - ref).abs().max())
+        r.setdefault("shape", {})[key] = list(got.shape)
+    for k in p.get("data", []):
+        v = item[k]
+        r.setdefault("data", {})[k] = v.tolist() if hasattr(v, "tolist") else v
+    res["items"].append(r)
+json.dump(res, open(out_path, "w"))
+"""
+
+
+def lerobot_probe(root, probes: list[dict], timeout: int = 240) -> dict:
+    """probes: [{"index": i, "videos": {key: [src_path, src_timestamp]}, "data": [feature, ...]}]"""
+    py = lerobot_python()
+    if py is None:
+        pytest.skip("no lerobot reader environment ($CURATE_LEROBOT_PYTHON, <repo>/.venv-lerobot, "
+                    "/work/venv-lerobot): cannot check the output with LeRobotDataset")
+    with tempfile.TemporaryDirectory() as td:
+        spec = Path(td) / "spec.json"
+        spec.write_text(json.dumps({"probes": probes}))
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(Path(td) / "hf"),
+               "SVT_LOG": "1"}
+        env.pop("PYTHONPATH", None)
+        p = subprocess.run([str(py), "-c", _SCRIPT, str(root), str(spec), str(Path(td) / "out.json")],
+                           capture_output=True, text=True, timeout=timeout, env=env)
+        if p.returncode != 0:
+            raise AssertionError(f"lerobot failed to read {root}:\n{p.stderr[-4000:]}")
+        return json.loads((Path(td) / "out.json").read_text())
