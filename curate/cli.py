@@ -164,6 +164,85 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
     finish(_run(IngestStage(ingest_out_dir(r), r), g))
 
 
+@command("filter")
+@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (default: QUALITY_DIR/../filtered): one LeRobot v3.0 dataset per source "
+                   "dataset + filter_report.json.")
+@click.option("--top", type=click.FloatRange(0, 1, min_open=True), default=None,
+              help="Keep chunks whose advantage is in the top fraction over all datasets (default 0.7); "
+                   "with --episodes: the top fraction of episodes by quality.")
+@click.option("--binary", is_flag=True, help="Keep chunks with advantage >= 0 (kappa = 0).")
+@click.option("--awr", is_flag=True, help="AWR weights w = min(exp(tau*delta), clip) (implies --mode weights).")
+@click.option("--tau", type=float, default=None, help="AWR temperature (paper: 10 RoboSuite, 2 AgileX; default 10).")
+@click.option("--clip", type=click.FloatRange(0, min_open=True), default=None, help="AWR weight ceiling (default 2).")
+@click.option("--episodes", "episodes_rule", is_flag=True, help="Keep or drop whole episodes by their quality score.")
+@click.option("--min-quality", type=float, default=None, help="With --episodes: keep episodes with quality >= this.")
+@click.option("--mode", type=click.Choice(["cut", "weights"]), default=None,
+              help="cut: kept runs become episodes (default); weights: the whole source, files linked, "
+                   "with weight/progress sidecars.")
+@click.option("--min-run", type=click.IntRange(1), default=None, help="Drop kept runs shorter than this (frames; default 1).")
+@click.option("--extend", type=click.IntRange(0), default=None,
+              help="Append this many following source frames to each kept run (weight 0 in sample_weights; "
+                   "e.g. H-1 so the last kept chunks keep their actions). Default 0.")
+@click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
+@click.option("--catalog", type=click.Path(exists=True), default=None,
+              help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
+                   "inputs.catalog, else QUALITY_DIR/../ingest/episodes.parquet.")
+@click.option("--source", "source_roots", multiple=True, metavar="NAME=PATH",
+              help="Source root of a dataset (overrides the ingest manifest / recipe).")
+@click.option("--recipe", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Recipe: its 'filter' section gives defaults, its 'sources' the roots.")
+@click.option("--copy", "copy_files", is_flag=True, help="Copy video/data files instead of hard-linking them.")
+@click.option("--allow-missing", is_flag=True,
+              help="Tolerate catalog episodes without quality rows (they are left out of cut output).")
+def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episodes_rule, min_quality, mode, min_run,
+               extend, datasets, catalog, source_roots, recipe, copy_files, allow_missing):
+    """Filter / weight the scored datasets into LeRobot v3.0 datasets without re-encoding (QUALITY_DIR:
+    the quality/ folder `curate score` wrote)."""
+    from .stages.filter import FilterConfig, run_filter
+
+    rules = [n for n, on in (("binary", binary), ("awr", awr), ("episodes", episodes_rule)) if on]
+    if len(rules) > 1:
+        raise StageError(f"choose one of --binary, --awr, --episodes (got {', '.join('--' + r for r in rules)})")
+    r = None
+    fsec: dict = {}
+    if recipe:
+        from . import recipe as rcp
+
+        r = rcp.load(recipe)
+        fsec = dict(r.get("filter") or {})
+    srcs = {}
+    for s in source_roots:
+        if "=" not in s:
+            raise StageError(f"--source {s!r}: expected NAME=PATH")
+        k, v = s.split("=", 1)
+        srcs[k] = v
+
+    def pick(cli, key, default):
+        return cli if cli is not None else fsec.get(key, default)
+
+    rule = rules[0] if rules else fsec.get("rule", "top")
+    cfg = FilterConfig(rule=rule, top=float(pick(top, "top", 0.7)), tau=float(pick(tau, "tau", 10.0)),
+                       clip=float(pick(clip, "clip", 2.0)), min_quality=pick(min_quality, "min_quality", None),
+                       mode=pick(mode, "mode", None), min_run=int(pick(min_run, "min_run", 1)),
+                       extend=int(pick(extend, "extend", 0)),
+                       hardlink=not copy_files and bool(fsec.get("hardlink", True)), datasets=tuple(datasets),
+                       allow_missing=allow_missing or bool(fsec.get("allow_missing", False)))
+    out = out or str(Path(quality_dir).resolve().parent / "filtered")
+    rep = run_filter(quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r, overwrite=g.overwrite)
+    k = rep.get("kappa")
+    head = f"filter: {rep['rule']} ({rep['mode']})"
+    if k is not None:
+        head += f", kappa={k:.6g}"
+    if rep.get("kept_fraction") is not None:
+        head += f", kept {rep['chunks_kept']:,}/{rep['chunks_finite']:,} chunks ({rep['kept_fraction']:.1%})"
+    tot = rep["totals"]
+    click.echo(f"{head}; {tot['frames_out']:,} frames in {tot['episodes_out']:,} episodes written to {out} "
+               f"({tot['bytes_linked']:,} bytes linked, {tot['bytes_copied']:,} copied, 0 re-encoded)"
+               + (" [already done]" if rep.get("already_done") else ""), err=True)
+
+
 def _run(stage, g: Globals) -> StageReport:
     from .stage import run_stage
 
