@@ -97,28 +97,47 @@ def write_quality(out: Path, episodes: list[dict], H: int = 10, seed: int = 0, c
     return q
 
 
-def lerobot_setup(out: Path, root: str, dataset: str = "ds", kinds=None, H: int = 10, drop_episodes=(),
-                  frame_delta: dict | None = None) -> tuple[Path, list[dict]]:
-    """Catalog + quality tables for a LeRobot (v2.1/v3.0) source at ``root``."""
+def lerobot_episodes(dataset: str, root: str, kinds=("noisy",), H: int = 10) -> tuple[list[dict], list[dict]]:
+    """(catalog rows, quality episodes) for every episode of a LeRobot (v2.1/v3.0) source."""
     from curate.lerobot import cut
 
     src = cut.open_lerobot(root, dataset)
-    eps = []
-    g = 0
-    for i, (ei, n, task) in enumerate(zip(src.ep_index, src.ep_length, src.ep_task)):
+    eps, g = [], 0
+    for ei, n, task in zip(src.ep_index, src.ep_length, src.ep_task):
         eps.append({"source_id": str(int(ei)), "episode_index": int(ei), "n_frames": int(n), "task": task,
                     "index0": g, "fps": src.fps})
         g += int(n)
-    fmt = src.family
-    rows = catalog_rows(dataset, fmt, eps, src.fps, H)
-    cat = write_catalog(out, {dataset: {"format": "lerobot", "path": str(root)}}, rows)
-    kinds = kinds or ["linear", "hesitate", "retry", "noisy"]
-    qeps = []
-    for i, (e, r) in enumerate(zip(eps, rows)):
-        if i in drop_episodes:
-            continue
-        n = e["n_frames"] + (frame_delta or {}).get(i, 0)
-        qeps.append({"dataset": dataset, "episode_key": r["episode_key"], "episode_index": e["episode_index"],
-                     "n_frames": n, "index0": e["index0"], "kind": kinds[i % len(kinds)], "fps": src.fps})
-    write_quality(out, qeps, H, catalog=cat)
-    return Path(out) / "quality", qeps
+    rows = catalog_rows(dataset, src.family, eps, src.fps, H)
+    qeps = [{"dataset": dataset, "episode_key": r["episode_key"], "episode_index": e["episode_index"],
+             "n_frames": e["n_frames"], "index0": e["index0"], "kind": kinds[i % len(kinds)], "fps": src.fps}
+            for i, (e, r) in enumerate(zip(eps, rows))]
+    return rows, qeps
+
+
+def file_episodes(dataset: str, fmt: str, root: str, rels: list[str], tasks: list[str], kinds=("noisy",),
+                  H: int = 10) -> tuple[list[dict], list[dict]]:
+    """(catalog rows, quality episodes) for a file-per-episode source (RoboReward, video folder)."""
+    from curate.lerobot.cut import probe_video_file
+
+    eps = []
+    for rel, task in zip(rels, tasks):
+        pr = probe_video_file(os.path.join(root, rel))
+        eps.append({"source_id": rel, "episode_index": None, "n_frames": pr["frames"], "task": task,
+                    "video_path": rel, "fps": pr["fps"]})
+    rows = catalog_rows(dataset, fmt, eps, eps[0]["fps"], H)
+    qeps = [{"dataset": dataset, "episode_key": r["episode_key"], "episode_index": None, "n_frames": e["n_frames"],
+             "index0": None, "kind": kinds[i % len(kinds)], "fps": e["fps"]} for i, (e, r) in enumerate(zip(eps, rows))]
+    return rows, qeps
+
+
+def setup(out, parts: list[tuple[str, str, str, list[dict], list[dict]]], H: int = 10, seed: int = 0,
+          mutate=None) -> Path:
+    """parts: (dataset, format, root, catalog rows, quality episodes). Writes the catalog
+    (+ ingest manifest) and the quality tables (its _manifest names the catalog); ``mutate``
+    may edit the quality episode list first. Returns the quality folder."""
+    rows = [r for p in parts for r in p[3]]
+    qeps = [q for p in parts for q in p[4]]
+    if mutate:
+        qeps = mutate(qeps)
+    cat = write_catalog(out, {p[0]: {"format": p[1], "path": str(p[2])} for p in parts}, rows)
+    return write_quality(out, qeps, H, seed=seed, catalog=cat)

@@ -35,42 +35,42 @@ import numpy as np
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.video_utils import decode_video_frames
-root, spec_path, out_path = sys.argv[1], sys.argv[2], sys.argv[3]
-spec = json.load(open(spec_path))
-ds = LeRobotDataset("local/filtered", root=root)
-res = {"len": len(ds), "num_episodes": ds.num_episodes, "fps": ds.fps, "items": []}
-for p in spec["probes"]:
-    item = ds[p["index"]]
-    r = {"index": int(item["index"]), "episode_index": int(item["episode_index"]),
-         "frame_index": int(item["frame_index"]), "timestamp": float(item["timestamp"]), "task": item["task"],
-         "diff": {}}
-    for key, (src, ts) in p["videos"].items():
-        ref = decode_video_frames(src, [ts], ds.tolerance_s, ds.video_backend).squeeze(0)
-        got = item[key]
-        r["diff"][key] = float((got - ref).abs().max())
-        r.setdefault("shape", {})[key] = list(got.shape)
-    for k in p.get("data", []):
-        v = item[k]
-        r.setdefault("data", {})[k] = v.tolist() if hasattr(v, "tolist") else v
-    res["items"].append(r)
-json.dump(res, open(out_path, "w"))
+spec_path, out_path = sys.argv[1], sys.argv[2]
+out = {}
+for job in json.load(open(spec_path)):
+    ds = LeRobotDataset("local/filtered", root=job["root"])
+    res = {"len": len(ds), "num_episodes": ds.num_episodes, "fps": ds.fps, "items": []}
+    for p in job["probes"]:
+        item = ds[p["index"]]
+        r = {"index": int(item["index"]), "episode_index": int(item["episode_index"]),
+             "frame_index": int(item["frame_index"]), "timestamp": float(item["timestamp"]), "task": item["task"],
+             "diff": {}, "frame": {}}
+        for key, (src, ts) in p["videos"].items():
+            ref = decode_video_frames(src, [ts], ds.tolerance_s, ds.video_backend).squeeze(0)
+            got = item[key]
+            r["diff"][key] = float((got - ref).abs().max())
+            r["frame"][key] = (got.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy().tolist()
+        res["items"].append(r)
+    out[job["root"]] = res
+json.dump(out, open(out_path, "w"))
 """
 
 
-def lerobot_probe(root, probes: list[dict], timeout: int = 240) -> dict:
-    """probes: [{"index": i, "videos": {key: [src_path, src_timestamp]}, "data": [feature, ...]}]"""
+def lerobot_probe(jobs: list[dict], timeout: int = 300) -> dict:
+    """jobs: [{"root": path, "probes": [{"index": i, "videos": {key: [src_path, src_timestamp]}}]}] —
+    one subprocess for all (lerobot's import costs ~10-20 s). Returns {root: result}."""
     py = lerobot_python()
     if py is None:
         pytest.skip("no lerobot reader environment ($CURATE_LEROBOT_PYTHON, <repo>/.venv-lerobot, "
                     "/work/venv-lerobot): cannot check the output with LeRobotDataset")
     with tempfile.TemporaryDirectory() as td:
         spec = Path(td) / "spec.json"
-        spec.write_text(json.dumps({"probes": probes}))
+        spec.write_text(json.dumps(jobs))
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(Path(td) / "hf"),
                "SVT_LOG": "1"}
         env.pop("PYTHONPATH", None)
-        p = subprocess.run([str(py), "-c", _SCRIPT, str(root), str(spec), str(Path(td) / "out.json")],
+        p = subprocess.run([str(py), "-c", _SCRIPT, str(spec), str(Path(td) / "out.json")],
                            capture_output=True, text=True, timeout=timeout, env=env)
         if p.returncode != 0:
-            raise AssertionError(f"lerobot failed to read {root}:\n{p.stderr[-4000:]}")
+            raise AssertionError(f"lerobot failed to read the filtered datasets:\n{p.stderr[-4000:]}")
         return json.loads((Path(td) / "out.json").read_text())
