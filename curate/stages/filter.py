@@ -536,7 +536,12 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     with atomic.atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         for p in prepared:
-            report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, keep, weight, mode, cfg, prov)
+            try:
+                report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, keep, weight, mode, cfg, prov)
+            except cut.CutError as e:  # the whole output is dropped: nothing partial is left
+                raise StageError(f"dataset {p.name!r} ({p.src.root}): {e} (nothing was written)") from e
+            except OSError as e:
+                raise StageError(f"dataset {p.name!r}: {e} (nothing was written)") from e
         tot = {k: sum(d[k] for d in report["datasets"].values()) for k in
                ("frames_source", "frames_out", "episodes_source", "episodes_out", "bytes_linked", "bytes_copied",
                 "bytes_reencoded")}

@@ -1,0 +1,206 @@
+"""Fixture sources (several cameras, several video files, a video folder) and bad input:
+mismatches are reported precisely and nothing partial is left behind."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from curate.stages.filter import FilterConfig, QualityMismatch, run_filter
+from curate.stage import StageError
+from tests.filter.helpers import file_episodes, lerobot_episodes, setup
+from tests.fixtures import read_frame_id, write_lerobot_v30, write_videofolder
+
+
+@pytest.fixture(scope="module")
+def fx(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fx")
+    v30 = write_lerobot_v30(base / "src_v30", n_episodes=5, fps=10, lengths=[30, 25, 40, 20, 35],
+                            cameras=("observation.images.front", "observation.images.wrist"),
+                            episodes_per_video_file=2, codec="h264")
+    vf = write_videofolder(base / "src_vf", n=3, fps=24)
+    return base, v30, vf
+
+
+def _parts(base, v30, vf):
+    rels = [e["path"] for e in vf["episodes"]]
+    return [("multi", "lerobot", v30["root"], *lerobot_episodes("multi", v30["root"])),
+            ("clips", "videofolder", vf["root"], *file_episodes("clips", "videofolder", vf["root"], rels,
+                                                                 [e["task"] for e in vf["episodes"]]))]
+
+
+def test_multi_camera_multi_file_source_and_video_folder(fx, tmp_path):
+    base, v30, vf = fx
+    q = setup(tmp_path, _parts(base, v30, vf))
+    rep = run_filter(q, tmp_path / "out", FilterConfig(top=0.6, extend=2))
+    root = tmp_path / "out" / "multi"
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert [k for k, f in info["features"].items() if f["dtype"] == "video"] == \
+        ["observation.images.front", "observation.images.wrist"]
+    eps = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    data = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    state = np.array(data.column("observation.state").to_pylist())  # fixture: [frame, episode]
+    w = pl.read_parquet(root / "sample_weights.parquet")["weight"].to_numpy()
+    assert set(np.unique(w)) <= {0.0, 1.0} and (w == 0).any()  # --extend frames carry weight 0
+    n_files = {k: set() for k in ("observation.images.front", "observation.images.wrist")}
+    import av
+
+    for e in eps:
+        g, n = e["dataset_from_index"], e["length"]
+        src_ep, a = int(state[g, 1]), int(state[g, 0])
+        np.testing.assert_array_equal(state[g:g + n, 0], np.arange(a, a + n))  # contiguous source frames
+        fe = v30["episodes"][src_ep]
+        for cam in n_files:
+            n_files[cam].add(e[f"videos/{cam}/file_index"])
+            src = fe["videos"][cam]
+            assert e[f"videos/{cam}/from_timestamp"] == pytest.approx(src["from_timestamp"] + a / 10)
+            # the linked file holds the source frame at that timestamp (frame number pattern)
+            p = root / "videos" / cam / "chunk-000" / f"file-{e[f'videos/{cam}/file_index']:03d}.mp4"
+            assert os.stat(p).st_ino == os.stat(os.path.join(v30["root"], src["video_path"])).st_ino or \
+                rep["datasets"]["multi"]["bytes_copied"] > 0
+            with av.open(str(p)) as c:
+                frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+            k0 = round(e[f"videos/{cam}/from_timestamp"] * 10)
+            assert read_frame_id(frames[k0]) == src["file_frame_offset"] + a
+            assert read_frame_id(frames[k0 + n - 1]) == src["file_frame_offset"] + a + n - 1
+    assert all(len(s) >= 2 for s in n_files.values())  # several source video files referenced
+    # the video folder became a v3.0 dataset with timestamp-only rows
+    vroot = tmp_path / "out" / "clips"
+    vinfo = json.loads((vroot / "meta" / "info.json").read_text())
+    assert vinfo["fps"] == 24 and set(vinfo["features"]) == {"observation.images.main", "timestamp", "frame_index",
+                                                             "episode_index", "index", "task_index"}
+    assert rep["totals"]["bytes_reencoded"] == 0
+
+
+def test_lerobot_reads_multi_camera_output(fx, tmp_path):
+    from tests.filter.lerobot_env import lerobot_probe
+
+    base, v30, vf = fx
+    q = setup(tmp_path, _parts(base, v30, vf))
+    run_filter(q, tmp_path / "out", FilterConfig(top=0.6))
+    jobs = []
+    for name in ("multi", "clips"):
+        root = tmp_path / "out" / name
+        eps = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+        info = json.loads((root / "meta" / "info.json").read_text())
+        keys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+        probes = []
+        for e in eps[:6]:
+            for off in (0, e["length"] // 2, e["length"] - 1):
+                vids = {}
+                for k in keys:
+                    p = root / "videos" / k / "chunk-000" / f"file-{e[f'videos/{k}/file_index']:03d}.mp4"
+                    vids[k] = [str(p), e[f"videos/{k}/from_timestamp"] + off / info["fps"]]
+                probes.append({"index": e["dataset_from_index"] + off, "videos": vids})
+        jobs.append({"root": str(root), "probes": probes})
+    res = lerobot_probe(jobs)
+    for job in jobs:
+        r = res[job["root"]]
+        assert r["num_episodes"] == json.loads((Path(job["root"]) / "meta" / "info.json").read_text())["total_episodes"]
+        for it in r["items"]:
+            assert all(d == 0.0 for d in it["diff"].values())
+        # fixture frames carry their number: check the decoded frame is the source's
+        if job["root"].endswith("multi"):
+            data = pq.read_table(Path(job["root"]) / "data" / "chunk-000" / "file-000.parquet")
+            st = np.array(data.column("observation.state").to_pylist())
+            for it in r["items"]:
+                a, ep = int(st[it["index"], 0]), int(st[it["index"], 1])
+                off = v30["episodes"][ep]["videos"]["observation.images.front"]["file_frame_offset"]
+                img = np.array(it["frame"]["observation.images.front"], np.uint8)
+                assert read_frame_id(img) == off + a
+
+
+def _mutated(tmp_path, fx, mutate):
+    base, v30, vf = fx
+    return setup(tmp_path, _parts(base, v30, vf), mutate=mutate)
+
+
+def _assert_nothing_left(out: Path):
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.tmp")]
+
+
+def test_missing_episode_is_reported(fx, tmp_path):
+    q = _mutated(tmp_path, fx, lambda qe: [e for e in qe if not (e["dataset"] == "multi" and e["episode_index"] == 3)])
+    with pytest.raises(QualityMismatch) as ei:
+        run_filter(q, tmp_path / "out", FilterConfig())
+    msg = str(ei.value)
+    assert "dataset 'multi'" in msg and "1 catalog episodes (status ok) have no rows" in msg
+    assert "(episode_index 3)" in msg
+    _assert_nothing_left(tmp_path / "out")
+
+
+def test_frame_count_mismatch_is_reported(fx, tmp_path):
+    def mutate(qe):
+        for e in qe:
+            if e["dataset"] == "multi" and e["episode_index"] == 2:
+                e["n_frames"] += 1
+            if e["dataset"] == "clips" and e["n_frames"] == 22:
+                e["n_frames"] -= 2
+        return qe
+    q = _mutated(tmp_path, fx, mutate)
+    with pytest.raises(QualityMismatch) as ei:
+        run_filter(q, tmp_path / "out", FilterConfig())
+    msg = str(ei.value)
+    assert "(episode_index 2): quality 41 frames, source 40" in msg
+    assert "dataset 'clips'" in msg and "quality 20 frames, source 22" in msg
+    _assert_nothing_left(tmp_path / "out")
+
+
+def test_unknown_episode_and_duplicate_frames(fx, tmp_path):
+    def mutate(qe):
+        qe.append({**qe[0], "episode_key": "multi-99-deadbeef0000", "episode_index": 99})
+        return qe
+    q = _mutated(tmp_path, fx, mutate)
+    with pytest.raises(QualityMismatch, match=r"1 quality episodes are not in the catalog: multi-99-deadbeef0000"):
+        run_filter(q, tmp_path / "out", FilterConfig())
+    # duplicated rows
+    c = pl.read_parquet(q / "chunks.parquet")
+    pl.concat([c, c.head(3)]).write_parquet(q / "chunks.parquet")
+    with pytest.raises(QualityMismatch, match="frame_index 0..n-1 exactly once"):
+        run_filter(q, tmp_path / "out", FilterConfig())
+    _assert_nothing_left(tmp_path / "out")
+
+
+def test_failure_while_writing_leaves_nothing(fx, tmp_path):
+    base, v30, vf = fx
+    broken = tmp_path / "broken"
+    shutil.copytree(v30["root"], broken)
+    os.remove(broken / "videos" / "observation.images.wrist" / "chunk-000" / "file-002.mp4")
+    parts = [("multi", "lerobot", str(broken), *lerobot_episodes("multi", str(broken)))]
+    q = setup(tmp_path, parts)
+    with pytest.raises(StageError, match="file-002.mp4 does not exist"):
+        run_filter(q, tmp_path / "out", FilterConfig(top=1.0))
+    _assert_nothing_left(tmp_path / "out")
+
+
+def test_cli(fx, tmp_path):
+    from curate.cli import main
+
+    base, v30, vf = fx
+    q = setup(tmp_path, _parts(base, v30, vf))
+    r = CliRunner().invoke(main, ["filter", str(q), "--binary", "--min-run", "2"])
+    assert r.exit_code == 0, r.output
+    assert "kappa=0" in r.output and "0 re-encoded" in r.output
+    assert (tmp_path / "filtered" / "multi" / "meta" / "info.json").is_file()
+    r = CliRunner().invoke(main, ["filter", str(q), "--awr", "--mode", "cut", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--mode weights" in r.output
+    r = CliRunner().invoke(main, ["filter", str(q), "--binary", "--awr", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2
+    # the catalog found through --catalog and the source root through --source
+    (q / "_manifest.json").unlink()
+    os.rename(tmp_path / "ingest", tmp_path / "cat")
+    r = CliRunner().invoke(main, ["filter", str(q), "--out", str(tmp_path / "y"), "--catalog", str(tmp_path / "cat"),
+                                  "--dataset", "multi", "--source", f"multi={v30['root']}", "--copy"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "y" / "filter_report.json").read_text())
+    assert list(rep["datasets"]) == ["multi"] and rep["datasets"]["multi"]["bytes_linked"] == 0
+    r = CliRunner().invoke(main, ["filter", str(q), "--out", str(tmp_path / "z")])
+    assert r.exit_code == 2 and "no catalog found" in r.output
