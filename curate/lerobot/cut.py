@@ -57,6 +57,8 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QKEYS = ("q01", "q10", "q50", "q90", "q99")
 STAT_KEYS = ("min", "max", "mean", "std", "count") + QKEYS
 QUANTILE_ROWS = 256  # per-episode quantiles from at most this many evenly spaced frames
+EPISODE_QUANTILE_BUDGET = 20_000_000  # per-episode quantiles only while sampled rows x dims stay below
+GLOBAL_QUANTILE_ROWS = 2_000_000  # stats.json quantiles: exact up to this many kept frames, else strided
 VIDEO_STAT_FRAMES = 8  # frames decoded per segment where the source carries no video stats
 NUMERIC = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32",
            "uint64", "bool")
@@ -504,49 +506,58 @@ def video_source(name: str, family: str, root: str, episodes: list[dict],
 
 # ============================================================================ stats
 
-def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-segment stats of x [M, D] (rows of segment i: starts[i]:starts[i]+lengths[i]).
-    Returns arrays [S, D]; quantiles exact for segments up to QUANTILE_ROWS rows, else from
-    QUANTILE_ROWS evenly spaced rows."""
+def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: np.ndarray,
+                   quantiles: bool = True) -> dict[str, np.ndarray]:
+    """Per-segment stats of x [M, D] (rows of segment i: starts[i]:starts[i]+lengths[i]),
+    arrays [S, D]. min/max/mean/std exact; with ``quantiles`` also q01…q99, exact for
+    segments up to QUANTILE_ROWS rows, else from QUANTILE_ROWS evenly spaced rows."""
     S, D = len(starts), x.shape[1]
-    xt = np.ascontiguousarray(x.T)  # [D, M]: reduceat over contiguous rows
-    out = {k: np.empty((S, D)) for k in ("min", "max", "mean", "std") + QKEYS}
-    cnt = lengths.astype(np.float64)
-    for d in range(D):
-        v = xt[d]
-        vf = v.astype(np.float64)
-        out["min"][:, d] = np.minimum.reduceat(vf, starts)
-        out["max"][:, d] = np.maximum.reduceat(vf, starts)
-        s1 = np.add.reduceat(vf, starts)
-        mean = s1 / cnt
-        s2 = np.add.reduceat((vf - mean[seg]) ** 2, starts)
-        out["mean"][:, d] = mean
-        out["std"][:, d] = np.sqrt(np.maximum(s2 / cnt, 0))
-    # quantiles: sample at most QUANTILE_ROWS rows per segment, sort within segments with one
-    # float64 sort of (segment id + value scaled into [0, 0.5]), linear interpolation like np.quantile
+    xt = np.ascontiguousarray(x.T, dtype=np.float64)  # [D, M]: reduceat along contiguous rows
+    cnt = lengths.astype(np.float64)[:, None]
+    out = {"min": np.minimum.reduceat(xt, starts, axis=1).T, "max": np.maximum.reduceat(xt, starts, axis=1).T}
+    mean = np.add.reduceat(xt, starts, axis=1).T / cnt
+    sq = np.add.reduceat(xt * xt, starts, axis=1).T / cnt
+    out["mean"] = mean
+    out["std"] = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+    out["count"] = lengths.astype(np.int64)[:, None]
+    if not quantiles:
+        return out
+    # sample at most QUANTILE_ROWS rows per segment; sort within segments with ONE float64 sort
+    # of (segment id + value scaled into [0, 0.5]) per dimension; linear interpolation (np.quantile)
     m = np.minimum(lengths, QUANTILE_ROWS)
-    pos, sseg, off = expand_segments(np.zeros(S, np.int64), m)
+    _, sseg, off = expand_segments(np.zeros(S, np.int64), m)
     src_rows = starts[sseg] + np.where(lengths[sseg] > QUANTILE_ROWS,
                                        (off * (lengths[sseg] - 1)) // np.maximum(m[sseg] - 1, 1), off)
     base = np.zeros(S, np.int64)
     base[1:] = np.cumsum(m)[:-1]
+    for qk in QKEYS:
+        out[qk] = np.empty((S, D))
+    p = np.outer(QUANTILES, m - 1)  # [5, S]
+    i0 = np.floor(p).astype(np.int64)
+    i1 = np.minimum(i0 + 1, m - 1)
+    fr = p - i0
     for d in range(D):
-        v = xt[d][src_rows].astype(np.float64)
+        v = xt[d][src_rows]
         lo, hi = v.min(), v.max()
         scale = (hi - lo) if hi > lo else 1.0
-        key = sseg + (v - lo) / scale * 0.5
-        key.sort()
-        vs = (key - sseg) * 2 * scale + lo  # sseg is non-decreasing: row i of the sorted key is still in sseg[i]
-        for qk, q in zip(QKEYS, QUANTILES):
-            p = q * (m - 1)
-            i0 = np.floor(p).astype(np.int64)
-            i1 = np.minimum(i0 + 1, m - 1)
-            fr = p - i0
-            out[qk][:, d] = vs[base + i0] * (1 - fr) + vs[base + i1] * fr
-    for qk in QKEYS:  # the recovered values carry float64 rounding: keep them inside [min, max]
+        key = sseg + (v - lo) * (0.5 / scale)
+        key.sort()  # sseg is non-decreasing: sorted row i still belongs to segment sseg[i]
+        vs = (key - sseg) * (2 * scale) + lo
+        qv = vs[base + i0] * (1 - fr) + vs[base + i1] * fr  # [5, S]
+        for j, qk in enumerate(QKEYS):
+            out[qk][:, d] = qv[j]
+    for qk in QKEYS:  # recovered values carry float64 rounding: keep them inside [min, max]
         np.clip(out[qk], out["min"], out["max"], out=out[qk])
-    out["count"] = lengths.astype(np.int64)[:, None]
     return out
+
+
+def _global_quantiles(x: np.ndarray) -> dict[str, np.ndarray]:
+    """q01…q99 over the rows of x [M, D]: exact up to GLOBAL_QUANTILE_ROWS rows, else over
+    that many evenly strided rows."""
+    if len(x) > GLOBAL_QUANTILE_ROWS:
+        x = x[np.linspace(0, len(x) - 1, GLOBAL_QUANTILE_ROWS).astype(np.int64)]
+    q = np.quantile(x.astype(np.float64), QUANTILES, axis=0)
+    return {k: q[i] for i, k in enumerate(QKEYS)}
 
 
 def _closed_form_stats(lengths: np.ndarray, offset: np.ndarray, scale: float) -> dict[str, np.ndarray]:
@@ -674,6 +685,7 @@ class CutResult:
     bytes_reencoded: int = 0
     files_linked: int = 0
     files_copied: int = 0
+    phases: dict = field(default_factory=dict)  # seconds per step
 
 
 def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
@@ -685,6 +697,16 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     the caller makes the whole output atomic). ``row_weight`` / ``row_progress``: per
     output row (segment order), written as ``sample_weights.parquet`` /
     ``wvm_progress.parquet`` (+ ``sarm_progress.parquet``, the name lerobot looks for)."""
+    import time
+
+    tick = [time.perf_counter()]
+    phases: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        phases[name] = round(phases.get(name, 0.0) + now - tick[0], 3)
+        tick[0] = now
+
     root = Path(root)
     seg_ep = np.asarray(seg_ep, np.int64)
     seg_a = np.asarray(seg_a, np.int64)
@@ -710,6 +732,7 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     tindex = {t: i for i, t in enumerate(tasks)}
     seg_task = np.array([tindex[str(t)] for t in task_str], np.int64)
 
+    lap("plan")
     # ---- data rows
     data = src.read_rows(src_ep_row, src_frame_pos) if src.features else pa.table({})
     if data.num_rows not in (0, M) or (src.features and data.num_rows != M):
@@ -742,6 +765,7 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
         hf = json.dumps({"info": {"features": hff}, "fingerprint": fp}).encode()
     schema = pa.schema(fields, metadata={b"huggingface": hf})
     table = pa.Table.from_arrays(cols, schema=schema)
+    lap("read_rows")
 
     # data files: roll over at data_files_size_in_mb, only on episode boundaries
     row_bytes = max(table.nbytes / max(M, 1), 1.0)
@@ -758,10 +782,12 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
         p.parent.mkdir(parents=True, exist_ok=True)
         part = table.slice(r0, r1 - r0)
         # one row group per episode would mirror lerobot; row groups of ~100k rows keep files lean
-        pq.write_table(part, p, compression="snappy", row_group_size=max(1, min(part.num_rows, 131072)))
+        pq.write_table(part, p, compression="snappy", row_group_size=max(1, min(part.num_rows, 131072)),
+                       use_dictionary=["episode_index", "task_index"])
 
+    lap("write_data")
     # ---- videos: link each referenced source file once (renumbered per key)
-    res = CutResult(str(root), S, M, len(tasks), n_data_files, {})
+    res = CutResult(str(root), S, M, len(tasks), n_data_files, {}, phases=phases)
     ep_cols: dict[str, Any] = {
         "episode_index": pa.array(np.arange(S, dtype=np.int64)),
         "tasks": pa.ListArray.from_arrays(pa.array(np.arange(S + 1, dtype=np.int32)),
@@ -819,14 +845,19 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
         ft.setdefault("info", {})["video.fps"] = fps
         features_json[vk.key] = ft
 
+    lap("videos")
     # ---- per-episode stats of the data features
-    for k, ft in feats.items():
-        if ft["dtype"] not in NUMERIC:
-            continue
+    numeric = [k for k, ft in feats.items() if ft["dtype"] in NUMERIC]
+    dims = sum(int(np.prod(feats[k]["shape"])) for k in numeric)
+    ep_quantiles = int(np.minimum(lengths, QUANTILE_ROWS).sum()) * dims <= EPISODE_QUANTILE_BUDGET
+    global_q: dict[str, dict] = {}
+    for k in numeric:
+        ft = feats[k]
         x = _column_matrix(table.column(k), ft["shape"], M)
         if x.dtype == np.bool_:
             x = x.astype(np.float64)
-        stats_per[k] = _segment_stats(x, ep_from, lengths, row_seg)
+        stats_per[k] = _segment_stats(x, ep_from, lengths, row_seg, quantiles=ep_quantiles)
+        global_q[k] = _global_quantiles(x)
         if ft["dtype"].startswith(("int", "uint")):
             stats_per[k]["min"] = stats_per[k]["min"].astype(np.int64)
             stats_per[k]["max"] = stats_per[k]["max"].astype(np.int64)
@@ -843,6 +874,7 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     for k in ("frame_index", "episode_index", "index", "task_index"):
         for s in ("min", "max"):
             stats_per[k][s] = np.round(stats_per[k][s]).astype(np.int64)
+    lap("episode_stats")
     order_keys = [v.key for v in src.videos] + [k for k in all_feats if k in stats_per]
     for k in order_keys:
         st = stats_per[k]
@@ -853,7 +885,7 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(S, np.int64))
     ep_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table(ep_cols), ep_path, compression="snappy")
+    pq.write_table(pa.table(ep_cols), ep_path, compression="snappy", use_dictionary=False)
 
     # ---- tasks.parquet (task string as the pandas index, like lerobot writes it)
     tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
@@ -873,6 +905,8 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     stats_json = {}
     for k in order_keys:
         agg = aggregate(stats_per[k])
+        if k in global_q:  # quantiles of the kept frames themselves (not averaged over episodes)
+            agg.update(global_q[k])
         if k in feats and feats[k]["dtype"].startswith(("int", "uint")) or k in DEFAULT_COLUMNS[1:]:
             agg["min"], agg["max"] = agg["min"].astype(np.int64), agg["max"].astype(np.int64)
         stats_json[k] = {s: np.asarray(v).tolist() for s, v in agg.items()}
@@ -894,8 +928,10 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
             "video_path": VIDEO_PATH if src.videos else None, "features": features_json}
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
 
+    lap("meta")
     # ---- sidecars keyed by the output's global index
     write_sidecars(root, np.arange(M, dtype=np.int64), row_seg, frame_index, row_progress, row_weight, provenance)
+    lap("sidecars")
     return res
 
 

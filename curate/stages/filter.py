@@ -156,14 +156,40 @@ def find_sources(catalog_path: Path, overrides: dict[str, str], recipe: dict | N
     return out
 
 
-def _read(path: Path, columns: list[str], required: list[str]) -> pa.Table:
+def _read(path: Path, columns: list[str], required: list[str], dictionary: tuple[str, ...] = ()) -> pa.Table:
     if not path.is_file():
         raise StageError(f"{path}: missing (written by `curate score`)")
     have = pq.read_schema(path).names
     miss = [c for c in required if c not in have]
     if miss:
         raise StageError(f"{path}: missing columns {miss} (has {have})")
-    return pq.read_table(path, columns=[c for c in columns if c in have])
+    return pq.read_table(path, columns=[c for c in columns if c in have],
+                         read_dictionary=[c for c in dictionary if c in have] or None)
+
+
+def _dict_codes(col: pa.ChunkedArray) -> tuple[np.ndarray, pa.Array]:
+    """(int64 codes per row, dictionary) of a string column read as dictionary (no string
+    materialisation: 10M episode keys cost a few ms)."""
+    if not pa.types.is_dictionary(col.type):
+        enc = col.combine_chunks().dictionary_encode()
+        return enc.indices.to_numpy().astype(np.int64), enc.dictionary
+    chunks = [c for c in col.chunks if len(c)]
+    if not chunks:
+        return np.zeros(0, np.int64), pa.array([], pa.string())
+    dictionary = chunks[0].dictionary
+    parts = []
+    for c in chunks:
+        if c.dictionary.equals(dictionary):
+            parts.append(c.indices.to_numpy(zero_copy_only=False).astype(np.int64))
+        else:  # remap this chunk's dictionary onto the first one (extending it)
+            new = pc.index_in(c.dictionary, value_set=dictionary).to_numpy(zero_copy_only=False)
+            new = np.where(np.isnan(new.astype(np.float64)), -1, new).astype(np.int64)
+            miss = np.flatnonzero(new < 0)
+            if len(miss):
+                dictionary = pa.concat_arrays([dictionary, c.dictionary.take(pa.array(miss))])
+                new[miss] = len(dictionary) - len(miss) + np.arange(len(miss))
+            parts.append(new[c.indices.to_numpy(zero_copy_only=False).astype(np.int64)])
+    return np.concatenate(parts), dictionary
 
 
 @dataclass
@@ -183,13 +209,17 @@ class Quality:
 
 def load_quality(qdir: Path) -> Quality:
     t = _read(qdir / "chunks.parquet", ["dataset", "episode_key", "episode_index", "frame_index", "index", "delta"],
-              ["dataset", "episode_key", "frame_index", "delta"])
+              ["dataset", "episode_key", "frame_index", "delta"], dictionary=("dataset", "episode_key"))
     n = t.num_rows
     if n == 0:
         raise StageError(f"{qdir / 'chunks.parquet'}: empty")
-    enc = t.column("episode_key").combine_chunks().dictionary_encode()
-    codes = enc.indices.to_numpy().astype(np.int64)
-    keys = enc.dictionary.to_numpy(zero_copy_only=False)
+    codes, dictionary = _dict_codes(t.column("episode_key"))
+    used = np.unique(codes)
+    if len(used) != len(dictionary):  # a dictionary may hold unused keys: compact it
+        remap = np.full(len(dictionary), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        codes, dictionary = remap[codes], dictionary.take(pa.array(used))
+    keys = dictionary.to_numpy(zero_copy_only=False)
     frame = t.column("frame_index").to_numpy().astype(np.int64)
     order = None
     if not _grouped(codes, frame, len(keys)):
@@ -226,14 +256,16 @@ def load_quality(qdir: Path) -> Quality:
         return a[order] if order is not None else a
 
     delta = col("delta", np.float64)
-    ds = col("dataset")
-    ds_ep = np.asarray(ds[starts]).astype(str)
+    dcodes, ddict = _dict_codes(t.column("dataset"))
+    if order is not None:
+        dcodes = dcodes[order]
+    ds_ep = np.asarray(ddict.to_numpy(zero_copy_only=False), dtype=object)[dcodes[starts]].astype(str)
     epi = col("episode_index", np.int64, -1)
     idx = col("index", np.int64, -1)
     value = None
     vpath = qdir / "values.parquet"
     if vpath.is_file():
-        value = _aligned_values(vpath, enc.dictionary, codes, frame)
+        value = _aligned_values(vpath, dictionary, codes, frame)
     return Quality(ds_ep, np.asarray(keys[codes[starts]]).astype(str), starts, lens,
                    None if epi is None else epi[starts], row_ep, frame, delta, value, idx)
 
@@ -251,8 +283,11 @@ def _grouped(codes: np.ndarray, frame: np.ndarray, n_keys: int) -> bool:
 
 
 def _aligned_values(vpath: Path, dictionary: pa.Array, codes: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    v = _read(vpath, ["episode_key", "frame_index", "value"], ["episode_key", "frame_index", "value"])
-    vc = pc.fill_null(pc.index_in(v.column("episode_key"), value_set=dictionary), -1).to_numpy().astype(np.int64)
+    v = _read(vpath, ["episode_key", "frame_index", "value"], ["episode_key", "frame_index", "value"],
+              dictionary=("episode_key",))
+    vcodes, vdict = _dict_codes(v.column("episode_key"))
+    remap = pc.fill_null(pc.index_in(vdict, value_set=dictionary), -1).to_numpy().astype(np.int64)
+    vc = remap[vcodes] if len(vcodes) else vcodes
     vf = v.column("frame_index").to_numpy().astype(np.int64)
     val = pc.fill_null(v.column("value").cast(pa.float64()), float("nan")).to_numpy()
     if not (len(vc) == len(codes) and np.array_equal(vc, codes) and np.array_equal(vf, frame)):
@@ -592,7 +627,7 @@ def _write_dataset(root: Path, p: Prepared, q: Quality, keep: np.ndarray, weight
                    bytes_linked=res.bytes_linked, bytes_copied=res.bytes_copied, files_linked=res.files_linked,
                    files_copied=res.files_copied, video_files=res.video_files, data_files=res.data_files,
                    sidecars=["wvm_progress.parquet", "sarm_progress.parquet", "sample_weights.parquet"]
-                   if value is not None else ["sample_weights.parquet"])
+                   if value is not None else ["sample_weights.parquet"], phases=res.phases)
     else:  # weights: the whole source, sidecars over the scored frames
         w = weight[rows]
         rep["weight_mean"] = float(w.mean()) if len(w) else None
