@@ -132,25 +132,31 @@ def main() -> None:
     ap.add_argument("--top", type=float, default=0.7)
     ap.add_argument("--workdir", default="/tmp/filter_scale")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
+    ap.add_argument("--reuse", action="store_true", help="reuse a kept work folder (skip building)")
     a = ap.parse_args()
     from curate.stages.filter import FilterConfig, run_filter
 
     work = Path(a.workdir)
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    t0 = time.perf_counter()
-    q = build(work, a.frames, a.episode_len, a.state_dim, a.action_dim)
-    print(f"built {a.frames:,}-frame source + quality tables in {time.perf_counter() - t0:.1f} s", flush=True)
-    t0 = time.perf_counter()
+    q = work / "out" / "quality"
+    if not (a.reuse and (q / "chunks.parquet").is_file()):
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        t0 = time.perf_counter()
+        q = build(work, a.frames, a.episode_len, a.state_dim, a.action_dim)
+        print(f"built {a.frames:,}-frame source + quality tables in {time.perf_counter() - t0:.1f} s", flush=True)
+    shutil.rmtree(work / "out" / "filtered", ignore_errors=True)
+    t0, c0 = time.perf_counter(), os.times()
     rep = run_filter(q, work / "out" / "filtered", FilterConfig(top=a.top))
-    dt = time.perf_counter() - t0
+    dt, c1 = time.perf_counter() - t0, os.times()
+    cpu = (c1.user - c0.user) + (c1.system - c0.system)
     d = rep["datasets"]["bench"]
     print(json.dumps({"frames": rep["chunks_total"], "kappa": rep["kappa"], "kept_fraction": rep["kept_fraction"],
                       "episodes_out": d["episodes_out"], "frames_out": d["frames_out"],
                       "bytes_reencoded": rep["totals"]["bytes_reencoded"], "timings": rep["timings"],
                       "write_seconds": d["seconds"], "phases": d.get("phases")}, indent=1))
-    print(f"filter --top {a.top} on {rep['chunks_total']:,} frames: {dt:.2f} s "
-          f"({rep['chunks_total'] / dt / 1e6:.2f} M frames/s), {os.cpu_count()} CPUs, target <= 15 s")
+    print(f"filter --top {a.top} on {rep['chunks_total']:,} frames -> {d['episodes_out']:,} episodes: "
+          f"wall {dt:.2f} s, CPU {cpu:.2f} s (user+sys), {os.cpu_count()} CPUs, load avg "
+          f"{os.getloadavg()[0]:.1f}; target <= 15 s")
     assert rep["totals"]["bytes_reencoded"] == 0
     if not a.keep:
         shutil.rmtree(work, ignore_errors=True)

@@ -58,7 +58,7 @@ QKEYS = ("q01", "q10", "q50", "q90", "q99")
 STAT_KEYS = ("min", "max", "mean", "std", "count") + QKEYS
 QUANTILE_ROWS = 256  # per-episode quantiles from at most this many evenly spaced frames
 EPISODE_QUANTILE_BUDGET = 20_000_000  # per-episode quantiles only while sampled rows x dims stay below
-GLOBAL_QUANTILE_ROWS = 2_000_000  # stats.json quantiles: exact up to this many kept frames, else strided
+GLOBAL_QUANTILE_ROWS = 1_000_000  # stats.json quantiles: exact up to this many kept frames, else strided
 VIDEO_STAT_FRAMES = 8  # frames decoded per segment where the source carries no video stats
 NUMERIC = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32",
            "uint64", "bool")
@@ -189,6 +189,7 @@ class CutSource:
     hf_schema_metadata: bytes | None = None
     data_files: list[str] = field(default_factory=list)  # LeRobot v3.0 data files
     ep_global_from: np.ndarray | None = None  # LeRobot v3.0: dataset_from_index per source episode
+    task_names: np.ndarray | None = None  # LeRobot: task string per source task_index (per-frame tasks)
 
     @property
     def n_episodes(self) -> int:
@@ -216,8 +217,29 @@ def _video_stats_from_table(t: pa.Table, key: str) -> dict[str, np.ndarray] | No
     out = {}
     for s, c in cols.items():
         if c in t.column_names and s != "count":
-            out[s] = np.array(t.column(c).to_pylist(), np.float64).reshape(t.num_rows, 3, 1, 1)
+            a = t.column(c).combine_chunks()
+            while pa.types.is_list(a.type) or pa.types.is_large_list(a.type) or pa.types.is_fixed_size_list(a.type):
+                a = a.flatten()
+            v = np.asarray(a.to_numpy(zero_copy_only=False), np.float64)
+            if v.size != t.num_rows * 3:
+                return None
+            out[s] = v.reshape(t.num_rows, 3, 1, 1)
     return out
+
+
+def _task_names(root: str, info: dict) -> np.ndarray | None:
+    from . import meta
+
+    try:
+        t, errs = meta.read_tasks(root, info)
+    except Exception:
+        return None
+    if t.num_rows == 0:
+        return None
+    ti = t.column("task_index").to_numpy()
+    names = np.full(int(ti.max()) + 1, None, dtype=object)
+    names[ti] = np.array(t.column("task").to_pylist(), dtype=object)
+    return names
 
 
 def open_lerobot(root: str, name: str | None = None) -> CutSource:
@@ -292,16 +314,16 @@ def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
 
     def read_rows(src_ep: np.ndarray, frame: np.ndarray) -> pa.Table:
         if "table" not in state:
-            cols = list(feats) + ["index", "episode_index", "frame_index"]
+            cols = list(feats) + ["index", "episode_index", "frame_index", "task_index"]
             tabs = []
             for p in data_files:
                 if not os.path.isfile(p):
                     raise CutError(f"{p}: data parquet missing")
                 have = pq.read_schema(p).names
-                miss = [c for c in cols if c not in have]
+                miss = [c for c in cols if c not in have and c != "task_index"]
                 if miss:
                     raise CutError(f"{p}: missing columns {miss} declared in meta/info.json")
-                tabs.append(pq.read_table(p, columns=cols))
+                tabs.append(pq.read_table(p, columns=[c for c in cols if c in have], memory_map=True))
             t = pa.concat_tables(tabs)
             idx = t.column("index").to_numpy()
             state["table"], state["inv"] = t, None
@@ -319,21 +341,32 @@ def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
                 raise CutError(f"{root}: data rows for some global indices are missing")
         elif pos.max(initial=-1) >= t.num_rows:
             raise CutError(f"{root}: data parquet holds {t.num_rows} rows, episodes need {int(pos.max()) + 1}")
-        out = t.take(pa.array(pos))
-        got_e = out.column("episode_index").to_numpy()
-        got_f = out.column("frame_index").to_numpy()
-        bad = np.flatnonzero((got_e != ep_index[src_ep]) | (got_f != frame))
+        keep_cols = [c for c in list(feats) + ["task_index"] if c in t.column_names]
+        out = t.select(keep_cols).take(pa.array(pos))
+        # the rows must be the episodes meta/episodes says: checked at every segment's first and
+        # last row (rows in between are contiguous by construction)
+        new = np.empty(len(pos), bool)
+        if len(pos):
+            new[0] = True
+            np.not_equal(pos[1:], pos[:-1] + 1, out=new[1:])
+        edge = np.flatnonzero(new | np.roll(new, -1))
+        ec = t.column("episode_index").take(pa.array(pos[edge])).to_numpy()
+        fc = t.column("frame_index").take(pa.array(pos[edge])).to_numpy()
+        bad = edge[np.flatnonzero((ec != ep_index[src_ep[edge]]) | (fc != frame[edge]))]
         if len(bad):
             j = bad[0]
+            got_e = {j: ec[np.searchsorted(edge, j)]}
+            got_f = {j: fc[np.searchsorted(edge, j)]}
             raise CutError(f"{root}: data row of global index {int(dfi[src_ep[j]] + frame[j])} is episode "
                            f"{int(got_e[j])} frame {int(got_f[j])}, meta/episodes says episode "
                            f"{int(ep_index[src_ep[j]])} frame {int(frame[j])}")
-        return out.select(list(feats))
+        return out
 
     return CutSource(name=name or Path(root).name, family="lerobot-v3.0", root=root,
                      fps=_fps_int(info["fps"], info["_path"]), robot_type=info.get("robot_type"), features=feats,
                      videos=videos, ep_index=ep_index, ep_length=length, ep_task=tasks, read_rows=read_rows,
-                     info=info, hf_schema_metadata=hf_md, data_files=data_files, ep_global_from=dfi)
+                     info=info, hf_schema_metadata=hf_md, data_files=data_files, ep_global_from=dfi,
+                     task_names=_task_names(root, info))
 
 
 def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
@@ -375,12 +408,13 @@ def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
         need = np.unique(src_ep)
         tabs, offs = [], np.zeros(len(length), np.int64)
         off = 0
-        cols = list(feats) + ["episode_index", "frame_index"]
+        cols = list(feats) + ["episode_index", "frame_index", "task_index"]
         for e in need:
             p = data_paths[e]
             if not os.path.isfile(p):
                 raise CutError(f"{p}: data parquet missing")
-            t = pq.read_table(p, columns=cols)
+            have = pq.read_schema(p).names
+            t = pq.read_table(p, columns=[c for c in cols if c in have], memory_map=True)
             if t.num_rows != length[e]:
                 raise CutError(f"{p}: {t.num_rows} rows, meta/episodes.jsonl says length {length[e]}")
             t = t.sort_by("frame_index")
@@ -395,11 +429,12 @@ def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
             j = bad[0]
             raise CutError(f"{data_paths[src_ep[j]]}: frame_index is not 0..length-1 (row {int(frame[j])} "
                            f"holds frame {int(got_f[j])})")
-        return out.select(list(feats))
+        return out.select([c for c in list(feats) + ["task_index"] if c in out.column_names])
 
     return CutSource(name=name or Path(root).name, family="lerobot-v2.1", root=root,
                      fps=_fps_int(info["fps"], info["_path"]), robot_type=info.get("robot_type"), features=feats,
-                     videos=videos, ep_index=ep_index, ep_length=length, ep_task=tasks, read_rows=read_rows, info=info)
+                     videos=videos, ep_index=ep_index, ep_length=length, ep_task=tasks, read_rows=read_rows, info=info,
+                     task_names=_task_names(root, info))
 
 
 def probe_video_file(path: str) -> dict:
@@ -513,13 +548,15 @@ def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: 
     segments up to QUANTILE_ROWS rows, else from QUANTILE_ROWS evenly spaced rows."""
     S, D = len(starts), x.shape[1]
     xt = np.ascontiguousarray(x.T, dtype=np.float64)  # [D, M]: reduceat along contiguous rows
-    cnt = lengths.astype(np.float64)[:, None]
+    cnt = lengths.astype(np.float64)
     out = {"min": np.minimum.reduceat(xt, starts, axis=1).T, "max": np.maximum.reduceat(xt, starts, axis=1).T}
-    mean = np.add.reduceat(xt, starts, axis=1).T / cnt
-    sq = np.add.reduceat(xt * xt, starts, axis=1).T / cnt
-    out["mean"] = mean
-    out["std"] = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+    mean = np.add.reduceat(xt, starts, axis=1) / cnt
+    np.multiply(xt, xt, out=xt)  # reuse the buffer for the squares
+    sq = np.add.reduceat(xt, starts, axis=1) / cnt
+    out["mean"] = mean.T
+    out["std"] = np.sqrt(np.maximum(sq - mean * mean, 0.0)).T
     out["count"] = lengths.astype(np.int64)[:, None]
+    del xt
     if not quantiles:
         return out
     # sample at most QUANTILE_ROWS rows per segment; sort within segments with ONE float64 sort
@@ -537,7 +574,7 @@ def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: 
     i1 = np.minimum(i0 + 1, m - 1)
     fr = p - i0
     for d in range(D):
-        v = xt[d][src_rows]
+        v = x[src_rows, d].astype(np.float64)
         lo, hi = v.min(), v.max()
         scale = (hi - lo) if hi > lo else 1.0
         key = sseg + (v - lo) * (0.5 / scale)
@@ -556,8 +593,8 @@ def _global_quantiles(x: np.ndarray) -> dict[str, np.ndarray]:
     that many evenly strided rows."""
     if len(x) > GLOBAL_QUANTILE_ROWS:
         x = x[np.linspace(0, len(x) - 1, GLOBAL_QUANTILE_ROWS).astype(np.int64)]
-    q = np.quantile(x.astype(np.float64), QUANTILES, axis=0)
-    return {k: q[i] for i, k in enumerate(QKEYS)}
+    q = np.quantile(x if x.dtype in (np.float32, np.float64) else x.astype(np.float64), QUANTILES, axis=0)
+    return {k: q[i].astype(np.float64) for i, k in enumerate(QKEYS)}
 
 
 def _closed_form_stats(lengths: np.ndarray, offset: np.ndarray, scale: float) -> dict[str, np.ndarray]:
@@ -699,13 +736,14 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     ``wvm_progress.parquet`` (+ ``sarm_progress.parquet``, the name lerobot looks for)."""
     import time
 
-    tick = [time.perf_counter()]
+    tick = [time.perf_counter(), time.process_time()]
     phases: dict[str, float] = {}
 
-    def lap(name: str) -> None:
-        now = time.perf_counter()
+    def lap(name: str) -> None:  # wall and CPU seconds per step
+        now, cpu = time.perf_counter(), time.process_time()
         phases[name] = round(phases.get(name, 0.0) + now - tick[0], 3)
-        tick[0] = now
+        phases[name + "_cpu"] = round(phases.get(name + "_cpu", 0.0) + cpu - tick[1], 3)
+        tick[0], tick[1] = now, cpu
 
     root = Path(root)
     seg_ep = np.asarray(seg_ep, np.int64)
@@ -724,29 +762,55 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     src_frame_pos, row_seg, row_off = expand_segments(seg_a, lengths)  # source frame number per row
     src_ep_row = seg_ep[row_seg]
 
-    # ---- tasks (compact, in order of first use)
-    task_str = np.array(src.ep_task, dtype=object)[seg_ep]
-    uniq_tasks, first = np.unique(task_str.astype(str), return_index=True)
-    order = np.argsort(first)
-    tasks = [str(uniq_tasks[i]) for i in order]
-    tindex = {t: i for i, t in enumerate(tasks)}
-    seg_task = np.array([tindex[str(t)] for t in task_str], np.int64)
-
-    lap("plan")
     # ---- data rows
     data = src.read_rows(src_ep_row, src_frame_pos) if src.features else pa.table({})
     if data.num_rows not in (0, M) or (src.features and data.num_rows != M):
         raise CutError(f"{src.name}: read {data.num_rows} data rows, expected {M}")
+    # ---- tasks: per frame where the source has task_index (LeRobot), else the episode's task;
+    # compacted to the tasks used, numbered in order of first use
+    row_task_str = None
+    if src.task_names is not None and "task_index" in data.column_names:
+        sti = data.column("task_index").to_numpy().astype(np.int64)
+        if sti.min(initial=0) < 0 or sti.max(initial=-1) >= len(src.task_names) or \
+                any(x is None for x in src.task_names[np.unique(sti)]):
+            raise CutError(f"{src.name}: data rows carry task_index values missing from the tasks table")
+        u, first, inv = np.unique(sti, return_index=True, return_inverse=True)
+        names = src.task_names[u].astype(str)
+    else:
+        sti = np.asarray(src.ep_task, dtype=object)[seg_ep].astype(str)
+        u, first, inv_seg = np.unique(sti, return_index=True, return_inverse=True)
+        names = u.astype(str)
+        first = ep_from[first]
+        inv = inv_seg[row_seg]
+    # equal strings under different source indices collapse into one output task
+    uniq_names, name_of = np.unique(names, return_inverse=True)
+    name_first = np.full(len(uniq_names), M, np.int64)
+    np.minimum.at(name_first, name_of, first)
+    rank = np.empty(len(uniq_names), np.int64)
+    rank[np.argsort(name_first, kind="stable")] = np.arange(len(uniq_names))
+    tasks = [str(x) for x in uniq_names[np.argsort(rank)]]
+    row_task = rank[name_of][inv].astype(np.int64)
+    seg_task = row_task[ep_from]  # the episode's first frame's task
+    T = len(tasks)
+    pair = np.unique(row_seg * T + row_task)  # distinct (episode, task), episode-major
+    pair_seg, pair_task = pair // T, pair % T
+    ep_tasks = pa.ListArray.from_arrays(
+        pa.array(np.searchsorted(pair_seg, np.arange(S + 1)).astype(np.int32)),
+        pa.array(np.array(tasks, dtype=object)[pair_task].tolist() if T else [], pa.string()))
+    if "task_index" in data.column_names:
+        data = data.drop_columns(["task_index"])
     frame_index = row_off
     default = {"timestamp": pa.array((frame_index / fps).astype(np.float32)),
                "frame_index": pa.array(frame_index), "episode_index": pa.array(row_seg),
-               "index": pa.array(np.arange(M, dtype=np.int64)), "task_index": pa.array(seg_task[row_seg])}
+               "index": pa.array(np.arange(M, dtype=np.int64)), "task_index": pa.array(row_task)}
     feats = dict(src.features)
     cols, fields = [], []
     for k, ft in feats.items():
         c = data.column(k)
         want = _arrow_type(ft)
-        if c.type != want:
+        same = c.type == want or (pa.types.is_fixed_size_list(c.type) and pa.types.is_fixed_size_list(want)
+                                   and c.type.list_size == want.list_size and c.type.value_type == want.value_type)
+        if not same:
             try:
                 c = c.cast(want)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
@@ -790,8 +854,7 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     res = CutResult(str(root), S, M, len(tasks), n_data_files, {}, phases=phases)
     ep_cols: dict[str, Any] = {
         "episode_index": pa.array(np.arange(S, dtype=np.int64)),
-        "tasks": pa.ListArray.from_arrays(pa.array(np.arange(S + 1, dtype=np.int32)),
-                                          pa.array([tasks[t] for t in seg_task], pa.string())),
+        "tasks": ep_tasks,
         "length": pa.array(lengths),
         "data/chunk_index": pa.array(seg_file // chunks_size),
         "data/file_index": pa.array(seg_file % chunks_size),
@@ -867,10 +930,9 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     stats_per["episode_index"]["std"][:] = 0
     stats_per["episode_index"]["count"] = lengths[:, None].astype(np.int64)
     stats_per["index"] = _closed_form_stats(lengths, ep_from.astype(np.float64), 1.0)
-    ti = seg_task.astype(np.float64)
-    stats_per["task_index"] = {"min": ti[:, None], "max": ti[:, None], "mean": ti[:, None],
-                               "std": np.zeros((S, 1)), "count": lengths[:, None].astype(np.int64),
-                               **{q: ti[:, None] for q in QKEYS}}
+    stats_per["task_index"] = _segment_stats(row_task[:, None], ep_from, lengths, row_seg,
+                                             quantiles=ep_quantiles)
+    global_q["task_index"] = _global_quantiles(row_task[:, None])
     for k in ("frame_index", "episode_index", "index", "task_index"):
         for s in ("min", "max"):
             stats_per[k][s] = np.round(stats_per[k][s]).astype(np.int64)
@@ -952,13 +1014,13 @@ def write_sidecars(root: Path, index: np.ndarray, episode_index: np.ndarray, fra
         t = pa.table({"index": pa.array(index, pa.int64()), "episode_index": pa.array(episode_index, pa.int64()),
                       "frame_index": pa.array(frame_index, pa.int64()), "progress_sparse": pa.array(p),
                       "progress_dense": pa.array(p)}).replace_schema_metadata(md)
-        pq.write_table(t, root / "wvm_progress.parquet")
+        pq.write_table(t, root / "wvm_progress.parquet", use_dictionary=["episode_index"])
         link_or_copy(root / "wvm_progress.parquet", root / "sarm_progress.parquet")
         out += ["wvm_progress.parquet", "sarm_progress.parquet"]
     if weight is not None:
         t = pa.table({"index": pa.array(index, pa.int64()),
                       "weight": pa.array(np.asarray(weight, np.float32))}).replace_schema_metadata(md)
-        pq.write_table(t, root / "sample_weights.parquet")
+        pq.write_table(t, root / "sample_weights.parquet", use_dictionary=False)
         out.append("sample_weights.parquet")
     return out
 

@@ -163,7 +163,7 @@ def _read(path: Path, columns: list[str], required: list[str], dictionary: tuple
     miss = [c for c in required if c not in have]
     if miss:
         raise StageError(f"{path}: missing columns {miss} (has {have})")
-    return pq.read_table(path, columns=[c for c in columns if c in have],
+    return pq.read_table(path, columns=[c for c in columns if c in have], memory_map=True,
                          read_dictionary=[c for c in dictionary if c in have] or None)
 
 
@@ -214,27 +214,22 @@ def load_quality(qdir: Path) -> Quality:
     if n == 0:
         raise StageError(f"{qdir / 'chunks.parquet'}: empty")
     codes, dictionary = _dict_codes(t.column("episode_key"))
-    used = np.unique(codes)
+    used = np.flatnonzero(np.bincount(codes, minlength=len(dictionary)))
     if len(used) != len(dictionary):  # a dictionary may hold unused keys: compact it
         remap = np.full(len(dictionary), -1, np.int64)
         remap[used] = np.arange(len(used))
         codes, dictionary = remap[codes], dictionary.take(pa.array(used))
     keys = dictionary.to_numpy(zero_copy_only=False)
-    frame = t.column("frame_index").to_numpy().astype(np.int64)
+    frame = np.asarray(t.column("frame_index").to_numpy(), np.int64)
     order = None
-    if not _grouped(codes, frame, len(keys)):
+    starts, lens, row_ep, ok = _episode_runs(codes, frame, len(keys))
+    if not ok:  # not grouped by episode / not in frame order: sort once and check again
         order = np.lexsort((frame, codes))
         codes, frame = codes[order], frame[order]
-    new = np.empty(n, bool)
-    new[0] = True
-    new[1:] = codes[1:] != codes[:-1]
-    starts = np.flatnonzero(new)
-    lens = np.diff(np.append(starts, n))
-    # rows of one episode: frame_index must be exactly 0..n-1
-    row_ep = np.repeat(np.arange(len(starts)), lens)
-    expect = np.arange(n) - starts[row_ep]
-    bad = np.flatnonzero(frame != expect)
-    if len(bad):
+        starts, lens, row_ep, ok = _episode_runs(codes, frame, len(keys))
+    if not ok:
+        expect = np.arange(n) - starts[row_ep]
+        bad = np.flatnonzero(frame != expect)
         probs = []
         for e in np.unique(row_ep[bad])[:MAX_LISTED]:
             f = frame[starts[e]:starts[e] + lens[e]]
@@ -248,11 +243,11 @@ def load_quality(qdir: Path) -> Quality:
         if name not in t.column_names:
             return None
         c = t.column(name)
-        if fill is not None:
+        if fill is not None and c.null_count:
             c = pc.fill_null(c, fill)
-        a = c.to_numpy(zero_copy_only=False)
+        a = c.to_numpy()
         if dtype is not None:
-            a = a.astype(dtype)
+            a = np.asarray(a, dtype)
         return a[order] if order is not None else a
 
     delta = col("delta", np.float64)
@@ -270,16 +265,18 @@ def load_quality(qdir: Path) -> Quality:
                    None if epi is None else epi[starts], row_ep, frame, delta, value, idx)
 
 
-def _grouped(codes: np.ndarray, frame: np.ndarray, n_keys: int) -> bool:
-    if len(codes) == 0:
-        return True
-    new = np.empty(len(codes), bool)
+def _episode_runs(codes: np.ndarray, frame: np.ndarray, n_keys: int):
+    """(starts, lengths, episode id per row, ok): ok when every episode's rows are contiguous
+    and carry frame_index 0..n-1 in order."""
+    n = len(codes)
+    new = np.empty(n, bool)
     new[0] = True
-    new[1:] = codes[1:] != codes[:-1]
-    if int(new.sum()) != n_keys:
-        return False
-    same = ~new[1:]
-    return bool(np.all(frame[1:][same] > frame[:-1][same]))
+    np.not_equal(codes[1:], codes[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    lens = np.diff(np.append(starts, n))
+    row_ep = np.cumsum(new) - 1
+    ok = len(starts) == n_keys and bool(np.array_equal(frame, np.arange(n) - starts[row_ep]))
+    return starts, lens, row_ep, ok
 
 
 def _aligned_values(vpath: Path, dictionary: pa.Array, codes: np.ndarray, frame: np.ndarray) -> np.ndarray:
@@ -288,8 +285,9 @@ def _aligned_values(vpath: Path, dictionary: pa.Array, codes: np.ndarray, frame:
     vcodes, vdict = _dict_codes(v.column("episode_key"))
     remap = pc.fill_null(pc.index_in(vdict, value_set=dictionary), -1).to_numpy().astype(np.int64)
     vc = remap[vcodes] if len(vcodes) else vcodes
-    vf = v.column("frame_index").to_numpy().astype(np.int64)
-    val = pc.fill_null(v.column("value").cast(pa.float64()), float("nan")).to_numpy()
+    vf = np.asarray(v.column("frame_index").to_numpy(), np.int64)
+    vcol = v.column("value")
+    val = (pc.fill_null(vcol.cast(pa.float64()), float("nan")) if vcol.null_count else vcol).to_numpy()
     if not (len(vc) == len(codes) and np.array_equal(vc, codes) and np.array_equal(vf, frame)):
         vcn = vc
         o = np.lexsort((vf, vcn))
@@ -479,7 +477,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
                catalog: str | None = None, sources: dict[str, str] | None = None, recipe: dict | None = None,
                overwrite: bool = False, provenance: dict | None = None) -> dict:
     """Run ``curate filter``; returns the report (also written to ``out/filter_report.json``)."""
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     cfg.check()
     mode = cfg.resolved_mode()
     qdir = Path(quality_dir)
@@ -500,7 +498,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
             raise StageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
 
     q = load_quality(qdir)
-    t_load = time.monotonic() - t0
+    t_load, c_load = time.monotonic() - t0, time.process_time() - c0
     names = sorted(set(q.dataset.tolist()))
     if cfg.datasets:
         unknown = sorted(set(cfg.datasets) - set(names))
@@ -553,7 +551,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     if problems:
         raise QualityMismatch("quality tables do not match the datasets (nothing was written):\n  - " +
                               "\n  - ".join(problems))
-    t_match = time.monotonic() - t0 - t_load
+    t_match, c_match = time.monotonic() - t0 - t_load, time.process_time() - c0 - c_load
 
     report: dict[str, Any] = {
         "version": 1, "rule": cfg.rule, "mode": mode, "kappa": kappa, "kappa_episodes": kappa_episodes,
@@ -582,7 +580,9 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
                 "bytes_reencoded")}
         report["totals"] = tot
         report["seconds"] = round(time.monotonic() - t0, 3)
-        report["timings"] = {"load_quality": round(t_load, 3), "match": round(t_match, 3)}
+        report["timings"] = {"load_quality": round(t_load, 3), "load_quality_cpu": round(c_load, 3),
+                             "match": round(t_match, 3), "match_cpu": round(c_match, 3),
+                             "cpu": round(time.process_time() - c0, 3)}
         atomic.write_json(tmp / "filter_report.json", report)
         manifest = {"stage": "filter", "code_version": __version__, "config_hash": chash, "config": cfg.as_dict(),
                     "inputs": inputs, "status": "done", "counts": tot, "seconds": report["seconds"],

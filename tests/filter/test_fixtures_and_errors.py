@@ -204,3 +204,32 @@ def test_cli(fx, tmp_path):
     assert list(rep["datasets"]) == ["multi"] and rep["datasets"]["multi"]["bytes_linked"] == 0
     r = CliRunner().invoke(main, ["filter", str(q), "--out", str(tmp_path / "z")])
     assert r.exit_code == 2 and "no catalog found" in r.output
+
+
+def test_egodex_source_keeps_transforms_as_per_frame_data(tmp_path):
+    """EgoDex: the kept segments' HDF5 transforms become observation.transforms.<joint>
+    float32[16] (4x4 row-major) and observation.confidences.<joint> float32 rows."""
+    from tests.filter.helpers import catalog_rows, write_catalog, write_quality
+    from tests.fixtures import write_egodex
+
+    ed = write_egodex(tmp_path / "ego", parts={"part1": {"fold_towel": 2}}, n_frames=30, fps=30)
+    eps = [{"source_id": e["source_id"], "episode_index": None, "n_frames": e["n_frames"], "task": e["task"],
+            "video_path": e["video_path"], "fps": 30} for e in ed["episodes"]]
+    rows = catalog_rows("ego", "egodex", eps, 30)
+    cat = write_catalog(tmp_path, {"ego": {"format": "egodex", "path": ed["root"]}}, rows)
+    q = write_quality(tmp_path, [{"dataset": "ego", "episode_key": r["episode_key"], "episode_index": None,
+                                  "n_frames": e["n_frames"], "index0": None, "kind": "noisy", "fps": 30}
+                                 for e, r in zip(eps, rows)], catalog=cat)
+    run_filter(q, tmp_path / "out", FilterConfig(top=0.5))
+    root = tmp_path / "out" / "ego"
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["observation.transforms.hip"]["shape"] == [16]
+    assert "observation.confidences.hip" in info["features"] and "/" not in "".join(info["features"])
+    data = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    eps_out = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    hip = np.array(data.column("observation.transforms.hip").to_pylist())
+    for e in eps_out:
+        g, n = e["dataset_from_index"], e["length"]
+        a = round(e["videos/observation.images.main/from_timestamp"] * 30)
+        # the fixture's transforms carry the frame number in [0, 3] (+ joint offset 1 for the hip)
+        np.testing.assert_allclose(hip[g:g + n, 3], np.arange(a, a + n) + 1)
