@@ -194,10 +194,12 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
 @click.option("--recipe", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Recipe: its 'filter' section gives defaults, its 'sources' the roots.")
 @click.option("--copy", "copy_files", is_flag=True, help="Copy video/data files instead of hard-linking them.")
+@click.option("--merge", "merge_name", default=None, metavar="NAME",
+              help="Write ONE dataset DIR/NAME from all datasets (same fps, features and video keys).")
 @click.option("--allow-missing", is_flag=True,
               help="Tolerate catalog episodes without quality rows (they are left out of cut output).")
 def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episodes_rule, min_quality, mode, min_run,
-               extend, datasets, catalog, source_roots, recipe, copy_files, allow_missing):
+               extend, datasets, catalog, source_roots, recipe, copy_files, merge_name, allow_missing):
     """Filter / weight the scored datasets into LeRobot v3.0 datasets without re-encoding (QUALITY_DIR:
     the quality/ folder `curate score` wrote)."""
     from .stages.filter import FilterConfig, run_filter
@@ -228,7 +230,8 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
                        mode=pick(mode, "mode", None), min_run=int(pick(min_run, "min_run", 1)),
                        extend=int(pick(extend, "extend", 0)),
                        hardlink=not copy_files and bool(fsec.get("hardlink", True)), datasets=tuple(datasets),
-                       allow_missing=allow_missing or bool(fsec.get("allow_missing", False)))
+                       allow_missing=allow_missing or bool(fsec.get("allow_missing", False)),
+                       merge=merge_name or fsec.get("merge"))
     out = out or str(Path(quality_dir).resolve().parent / "filtered")
     rep = run_filter(quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r, overwrite=g.overwrite)
     k = rep.get("kappa")

@@ -895,13 +895,19 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
         ep_cols[f"videos/{vk.key}/to_timestamp"] = pa.array(to)
         if vk.ep_stats is not None and all(k in vk.ep_stats for k in ("min", "max", "mean", "std")):
             st = {k: v[seg_ep] for k, v in vk.ep_stats.items()}
+            todo = np.isnan(st["mean"].reshape(S, -1)).any(1)  # merged sources: some carry none
         else:
-            st = {k: np.empty((S, 3, 1, 1)) for k in ("min", "max", "mean", "std") + QKEYS}
-            for u in np.unique(src_file):
-                sel = np.flatnonzero(src_file == u)
+            st = {k: np.full((S, 3, 1, 1), np.nan) for k in ("min", "max", "mean", "std") + QKEYS}
+            todo = np.ones(S, bool)
+        if todo.any():
+            for k in ("min", "max", "mean", "std") + QKEYS:
+                st.setdefault(k, np.full((S, 3, 1, 1), np.nan))
+            for u in np.unique(src_file[todo]):
+                sel = np.flatnonzero(todo & (src_file == u))
                 d = _decode_video_stats(vk.files[int(u)], frm[sel], lengths[sel], fps)
-                for k in st:
+                for k in d:
                     st[k][sel] = d[k]
+            st = {k: v for k, v in st.items() if not np.isnan(v).any()}
         st["count"] = lengths[:, None].astype(np.int64)
         stats_per[vk.key] = st
         ft = json.loads(json.dumps(vk.feature))
@@ -1053,3 +1059,73 @@ def link_tree(src_root: str, dst_root: Path, allow_link: bool = True, copy_dirs:
                 out["bytes_copied"] += size
                 out["files_copied"] += 1
     return out
+
+
+def merge_sources(name: str, sources: list[CutSource]) -> tuple[CutSource, np.ndarray]:
+    """One source over several (``curate filter --merge``): same fps, same per-frame features
+    (names, dtype, shape) and the same video keys (same frame size). Episodes are concatenated
+    in the given order; returns (merged source, episode offset of each source)."""
+    if not sources:
+        raise CutError("nothing to merge")
+    a = sources[0]
+    probs = []
+    for s in sources[1:]:
+        if s.fps != a.fps:
+            probs.append(f"{s.name} has fps {s.fps}, {a.name} has {a.fps}")
+        fa = {k: (v["dtype"], list(v["shape"])) for k, v in a.features.items()}
+        fs = {k: (v["dtype"], list(v["shape"])) for k, v in s.features.items()}
+        if fa != fs:
+            probs.append(f"{s.name} has per-frame features {fs}, {a.name} has {fa}")
+        ka = {v.key: list(v.feature.get("shape", [])) for v in a.videos}
+        ks = {v.key: list(v.feature.get("shape", [])) for v in s.videos}
+        if ka != ks:
+            probs.append(f"{s.name} has videos {ks}, {a.name} has {ka}")
+    if probs:
+        raise CutError("cannot merge into one LeRobot dataset: " + "; ".join(probs))
+    offs = np.concatenate([[0], np.cumsum([s.n_episodes for s in sources])]).astype(np.int64)
+    videos = []
+    for i, vk in enumerate(a.videos):
+        files, ep_file, ep_from, stats = [], [], [], {}
+        parts = [next(v for v in s.videos if v.key == vk.key) for s in sources]
+        for s, v in zip(sources, parts):
+            ep_file.append(v.ep_file + len(files))
+            files += v.files
+            ep_from.append(v.ep_from)
+        for st in ("min", "max", "mean", "std") + QKEYS:
+            blocks = []
+            for s, v in zip(sources, parts):
+                if v.ep_stats is not None and st in v.ep_stats:
+                    blocks.append(v.ep_stats[st])
+                else:  # NaN: computed by decoding for this source's segments
+                    blocks.append(np.full((s.n_episodes, 3, 1, 1), np.nan))
+            stats[st] = np.concatenate(blocks)
+        videos.append(VideoKey(vk.key, vk.feature, files, np.concatenate(ep_file), np.concatenate(ep_from), stats))
+    names = None
+    t_off = np.zeros(len(sources), np.int64)
+    if all(s.task_names is not None for s in sources):
+        names = np.concatenate([s.task_names for s in sources])
+        t_off = np.concatenate([[0], np.cumsum([len(s.task_names) for s in sources])[:-1]]).astype(np.int64)
+
+    def read_rows(src_ep: np.ndarray, frame: np.ndarray) -> pa.Table:
+        which = np.searchsorted(offs, src_ep, side="right") - 1
+        tabs = []
+        bounds = np.flatnonzero(np.diff(which)) + 1
+        for lo, hi in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [len(src_ep)]])):
+            i = int(which[lo])
+            t = sources[i].read_rows(src_ep[lo:hi] - offs[i], frame[lo:hi])
+            if names is None and "task_index" in t.column_names:
+                t = t.drop_columns(["task_index"])
+            elif "task_index" in t.column_names:
+                ti = t.column("task_index").to_numpy() + t_off[i]
+                t = t.set_column(t.column_names.index("task_index"), "task_index", pa.array(ti))
+            tabs.append(t)
+        return pa.concat_tables(tabs, promote_options="permissive") if tabs else pa.table({})
+
+    merged = CutSource(name=name, family="merged:" + ",".join(s.family for s in sources), root=a.root, fps=a.fps,
+                       robot_type=a.robot_type if all(s.robot_type == a.robot_type for s in sources) else None,
+                       features=a.features, videos=videos,
+                       ep_index=np.concatenate([s.ep_index for s in sources]),
+                       ep_length=np.concatenate([s.ep_length for s in sources]),
+                       ep_task=[t for s in sources for t in s.ep_task], read_rows=read_rows, info=a.info,
+                       hf_schema_metadata=a.hf_schema_metadata, task_names=names)
+    return merged, offs[:-1]

@@ -19,7 +19,8 @@ Rules (paper Appendix E; κ computed once over all datasets together and recorde
 
 Output (``--out DIR``, written to a temp folder and renamed: complete or absent)
 -----------------------------------------------------------------------------------
-``DIR/<dataset>/`` a LeRobot v3.0 dataset per source dataset (``--mode cut``: kept runs become
+``DIR/<dataset>/`` a LeRobot v3.0 dataset per source dataset, or ``DIR/<name>/`` one for all with
+``--merge NAME`` (same fps, per-frame features and video keys required) (``--mode cut``: kept runs become
 episodes, video entries point into the hard-linked source files, no re-encoding;
 ``--mode weights``: the whole source, files hard-linked, v3.0 metadata copied or — for
 other layouts — written), each with ``wvm_progress.parquet`` (+ the same file as
@@ -78,6 +79,7 @@ class FilterConfig:
     hardlink: bool = True
     datasets: tuple[str, ...] = ()
     allow_missing: bool = False
+    merge: str | None = None  # name of the one merged output dataset (None: one output per dataset)
 
     def resolved_mode(self) -> str:
         m = self.mode or ("weights" if self.rule == "awr" else "cut")
@@ -100,7 +102,7 @@ class FilterConfig:
 
     def as_dict(self) -> dict:
         d = {k: getattr(self, k) for k in ("rule", "top", "tau", "clip", "min_quality", "min_run", "extend",
-                                           "hardlink", "allow_missing")}
+                                           "hardlink", "allow_missing", "merge")}
         d["mode"] = self.resolved_mode()
         d["datasets"] = list(self.datasets)
         return d
@@ -551,6 +553,15 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     if problems:
         raise QualityMismatch("quality tables do not match the datasets (nothing was written):\n  - " +
                               "\n  - ".join(problems))
+    if cfg.merge and prepared:
+        try:
+            merged, offs = cut.merge_sources(cfg.merge, [p.src for p in prepared])
+        except cut.CutError as e:
+            raise StageError(f"--merge: {e}") from e
+        mp = Prepared(cfg.merge, {"format": "merged", "sources": [p.name for p in prepared]}, merged,
+                      np.concatenate([p.q_eps for p in prepared]),
+                      np.concatenate([p.src_pos + o for p, o in zip(prepared, offs)]))
+        prepared = [mp]
     t_match, c_match = time.monotonic() - t0 - t_load, time.process_time() - c0 - c_load
 
     report: dict[str, Any] = {
@@ -602,6 +613,8 @@ def _write_dataset(root: Path, p: Prepared, q: Quality, keep: np.ndarray, weight
                            "frames_source": int(src.ep_length.sum()), "frames_scored": n_frames,
                            "episodes_source": int(src.n_episodes), "episodes_scored": int(len(q_eps)),
                            "bytes_reencoded": 0}
+    if p.spec.get("sources"):
+        rep["merged_from"] = list(p.spec["sources"])
     value = q.value[rows] if q.value is not None else None
     t0 = time.monotonic()
     if mode == "cut":

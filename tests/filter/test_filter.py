@@ -336,3 +336,26 @@ def test_rerun_same_config_is_a_no_op_and_other_config_refuses(world, tmp_path):
     assert rep.get("already_done")
     with pytest.raises(StageError, match="exists"):
         run_filter(world["q"], world["base"] / "top", FilterConfig(top=0.5))
+
+
+def test_merge_v30_and_v21_into_one_dataset(world, tmp_path):
+    from curate.stage import StageError
+
+    rep = run_filter(world["q"], tmp_path / "m", FilterConfig(merge="robosuite", datasets=("v30", "v21")))
+    d = rep["datasets"]["robosuite"]
+    assert d["merged_from"] == ["v21", "v30"] and d["bytes_reencoded"] == 0
+    root = tmp_path / "m" / "robosuite"
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["total_frames"] == d["frames_kept_by_rule"]
+    eps = _episodes(root)
+    files = {e[f"videos/{KEY}/file_index"] for e in eps}
+    assert len(files) == 9  # the 8 v2.1 episode files + the one v3.0 file, each linked once
+    tasks = pq.read_table(root / "meta" / "tasks.parquet").column("__index_level_0__").to_pylist()
+    assert len(tasks) == 2 and set(tasks) == {t for e in eps for t in e["tasks"]}  # same strings: one task
+    data = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    ti = data.column("task_index").to_numpy()
+    for e in eps[:: max(1, len(eps) // 10)]:
+        assert {tasks[i] for i in ti[e["dataset_from_index"]:e["dataset_to_index"]]} == set(e["tasks"])
+    with pytest.raises(StageError, match="cannot merge"):
+        run_filter(world["q"], tmp_path / "m2", FilterConfig(merge="all"))
+    assert not (tmp_path / "m2").exists()
