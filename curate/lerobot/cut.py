@@ -196,6 +196,25 @@ class CutSource:
         return len(self.ep_length)
 
 
+def take_rows(t: pa.Table, pos: np.ndarray) -> pa.Table:
+    """``t.take(pos)``; for ascending ``pos`` chunk by chunk (take() across many chunks, or a
+    combine_chunks() copy first, costs seconds at 10M rows)."""
+    pos = np.asarray(pos, np.int64)
+    if len(pos) < 2 or not np.all(pos[1:] >= pos[:-1]):
+        return t.combine_chunks().take(pa.array(pos))
+    cols = []
+    for c in t.columns:
+        bounds = np.concatenate([[0], np.cumsum([len(ch) for ch in c.chunks])]).astype(np.int64)
+        cut_at = np.searchsorted(pos, bounds)
+        parts = []
+        for i, ch in enumerate(c.chunks):
+            a, b = cut_at[i], cut_at[i + 1]
+            if b > a:
+                parts.append(ch.take(pa.array(pos[a:b] - bounds[i])))
+        cols.append(pa.chunked_array(parts, type=c.type))
+    return pa.Table.from_arrays(cols, schema=t.schema)
+
+
 def _read_json(p) -> dict:
     with open(p, "rb") as f:
         return json.loads(f.read().decode("utf-8"))
@@ -342,7 +361,7 @@ def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
         elif pos.max(initial=-1) >= t.num_rows:
             raise CutError(f"{root}: data parquet holds {t.num_rows} rows, episodes need {int(pos.max()) + 1}")
         keep_cols = [c for c in list(feats) + ["task_index"] if c in t.column_names]
-        out = t.select(keep_cols).take(pa.array(pos))
+        out = take_rows(t.select(keep_cols), pos)
         # the rows must be the episodes meta/episodes says: checked at every segment's first and
         # last row (rows in between are contiguous by construction)
         new = np.empty(len(pos), bool)
@@ -350,8 +369,8 @@ def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
             new[0] = True
             np.not_equal(pos[1:], pos[:-1] + 1, out=new[1:])
         edge = np.flatnonzero(new | np.roll(new, -1))
-        ec = t.column("episode_index").take(pa.array(pos[edge])).to_numpy()
-        fc = t.column("frame_index").take(pa.array(pos[edge])).to_numpy()
+        ec = t.column("episode_index").to_numpy()[pos[edge]]
+        fc = t.column("frame_index").to_numpy()[pos[edge]]
         bad = edge[np.flatnonzero((ec != ep_index[src_ep[edge]]) | (fc != frame[edge]))]
         if len(bad):
             j = bad[0]
@@ -421,7 +440,7 @@ def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
             tabs.append(t)
             offs[e] = off
             off += t.num_rows
-        t = pa.concat_tables(tabs, promote_options="permissive")
+        t = pa.concat_tables(tabs, promote_options="permissive").combine_chunks()
         out = t.take(pa.array(offs[src_ep] + frame))
         got_f = out.column("frame_index").to_numpy()
         bad = np.flatnonzero(got_f != frame)
