@@ -745,7 +745,20 @@ class CutResult:
 
 
 def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
-              *, row_weight: np.ndarray | None = None, row_progress: np.ndarray | None = None,
+              **kw) -> "CutResult":
+    """See :func:`_write_cut`. Runs the parquet writes on a second thread and always waits for
+    it — also when something fails — so the caller's atomic clean-up never races a writer."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1)
+    try:
+        return _write_cut(root, src, seg_ep, seg_a, seg_b, _pool=pool, **kw)
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
+              *, _pool, row_weight: np.ndarray | None = None, row_progress: np.ndarray | None = None,
               chunks_size: int = 1000, data_files_size_in_mb: float = 100, video_files_size_in_mb: float = 200,
               allow_link: bool = True, provenance: dict | None = None) -> CutResult:
     """Write the LeRobot v3.0 dataset of segments ``[seg_a, seg_b)`` of source episodes
@@ -857,16 +870,22 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
     seg_file = np.unique(seg_file, return_inverse=True)[1].astype(np.int64)  # 0..F-1 without gaps
     n_data_files = int(seg_file.max()) + 1
     file_first_seg = np.searchsorted(seg_file, np.arange(n_data_files + 1))
-    for f in range(n_data_files):
-        r0 = int(ep_from[file_first_seg[f]])
-        r1 = M if f == n_data_files - 1 else int(ep_from[file_first_seg[f + 1]])
-        c, fi = _chunk_file(f, chunks_size)
-        p = root / DATA_PATH.format(chunk_index=c, file_index=fi)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        part = table.slice(r0, r1 - r0)
-        # one row group per episode would mirror lerobot; row groups of ~100k rows keep files lean
-        pq.write_table(part, p, compression="snappy", row_group_size=max(1, min(part.num_rows, 131072)),
-                       use_dictionary=["episode_index", "task_index"])
+    def write_data_files() -> None:
+        for f in range(n_data_files):
+            r0 = int(ep_from[file_first_seg[f]])
+            r1 = M if f == n_data_files - 1 else int(ep_from[file_first_seg[f + 1]])
+            c, fi = _chunk_file(f, chunks_size)
+            p = root / DATA_PATH.format(chunk_index=c, file_index=fi)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            part = table.slice(r0, r1 - r0)
+            # row groups of ~100k rows (lerobot writes one per episode: 400k tiny groups at this scale)
+            pq.write_table(part, p, compression="snappy", row_group_size=max(1, min(part.num_rows, 131072)),
+                           use_dictionary=["episode_index", "task_index"])
+
+    # parquet writing releases the GIL: the data files (and later the sidecars) are written on a
+    # second thread while the stats and metadata are computed here (2 cores: ~30% less wall time)
+    pool = _pool
+    pending = [pool.submit(write_data_files)]
 
     lap("write_data")
     # ---- videos: link each referenced source file once (renumbered per key)
@@ -1017,8 +1036,11 @@ def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a
 
     lap("meta")
     # ---- sidecars keyed by the output's global index
-    write_sidecars(root, np.arange(M, dtype=np.int64), row_seg, frame_index, row_progress, row_weight, provenance)
-    lap("sidecars")
+    pending.append(pool.submit(write_sidecars, root, np.arange(M, dtype=np.int64), row_seg, frame_index,
+                               row_progress, row_weight, provenance))
+    for fut in pending:
+        fut.result()
+    lap("sidecars+data_wait")
     return res
 
 

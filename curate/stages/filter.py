@@ -6,7 +6,8 @@ Inputs
   ``values.parquet`` (per source frame V, for the progress sidecar), ``episodes.parquet``
   (per episode ``quality``, for ``--episodes``).
 * The catalog (``<output>/ingest/episodes.parquet``), found in this order: ``--catalog``;
-  ``QUALITY_DIR/_manifest.json`` → ``inputs.catalog``; ``QUALITY_DIR/../ingest/episodes.parquet``.
+  ``QUALITY_DIR/_manifest.json`` → ``inputs.catalog`` (a parquet) or ``inputs.ingest`` (the
+  ingest folder — what ``curate score`` records); ``QUALITY_DIR/../ingest/episodes.parquet``.
 * Each dataset's source root and format: ``--source NAME=PATH`` overrides; else the
   catalog folder's ``_manifest.json`` ``inputs`` (``{name: {format, path}}``, written by
   ``curate ingest``); else ``--recipe``'s ``sources``.
@@ -127,12 +128,15 @@ def find_catalog(quality_dir: Path, catalog: str | None = None) -> Path:
         cands.append(("--catalog", p / "episodes.parquet" if p.is_dir() else p))
     else:
         m = _read_manifest(quality_dir)
-        c = (m.get("inputs") or {}).get("catalog") if isinstance(m.get("inputs"), dict) else None
-        if c:
-            p = Path(c)
-            if not p.is_absolute():
-                p = (quality_dir / p)
-            cands.append((f"{quality_dir / '_manifest.json'} inputs.catalog", p / "episodes.parquet" if p.is_dir() else p))
+        inputs = m.get("inputs") if isinstance(m.get("inputs"), dict) else {}
+        for key in ("catalog", "ingest"):  # `curate score` records inputs.ingest (the ingest folder)
+            c = inputs.get(key)
+            if c:
+                p = Path(c)
+                if not p.is_absolute():
+                    p = quality_dir / p
+                cands.append((f"{quality_dir / '_manifest.json'} inputs.{key}",
+                              p / "episodes.parquet" if p.suffix != ".parquet" else p))
         cands.append(("default", quality_dir.parent / "ingest" / "episodes.parquet"))
     for why, p in cands:
         if p.is_file():

@@ -93,7 +93,8 @@ def write_quality(out: Path, episodes: list[dict], H: int = 10, seed: int = 0, c
                    q / "chunks.parquet")
     pq.write_table(pa.Table.from_pylist(eprows), q / "episodes.parquet")
     if catalog is not None:
-        (q / "_manifest.json").write_text(json.dumps({"stage": "score", "inputs": {"catalog": str(catalog)}}))
+        # as `curate score` records it: the ingest folder
+        (q / "_manifest.json").write_text(json.dumps({"stage": "score", "inputs": {"ingest": str(catalog.parent)}}))
     return q
 
 
