@@ -29,6 +29,18 @@ other layouts — written), each with ``wvm_progress.parquet`` (+ the same file 
 ``index``; ``DIR/filter_report.json`` (``schemas/filter_report.schema.json``);
 ``DIR/_manifest.json``.
 
+Sidecars (per output dataset, keyed by ITS global ``index``; lerobot's conventions)
+-------------------------------------------------------------------------------------
+* ``wvm_progress.parquet`` = ``sarm_progress.parquet`` (one file, two names; lerobot's RA-BC
+  weighting reads ``<root>/sarm_progress.parquet`` by default): ``index`` int64,
+  ``episode_index`` int64, ``frame_index`` int64, ``progress_sparse`` float32,
+  ``progress_dense`` float32 — both progress columns hold the WVM value V of that frame
+  (one head), so ``head_mode`` sparse or dense both work; NaN where a frame has no value.
+* ``sample_weights.parquet``: ``index`` int64, ``weight`` float32 ≥ 0 (lerobot's static
+  sample weighting, PR #4222): cut mode 1 for kept frames, 0 for ``--extend`` frames;
+  weights mode 1[Δ ≥ κ] (top/binary), min(exp(τΔ), δ) (awr), 1[episode kept] (episodes).
+  Frames with a NaN Δ are never kept (weight 0), AWR gives them 1.0.
+
 A quality table that does not match its dataset (episodes missing either way, frame
 counts or indices that differ) stops the command before anything is written, with every
 mismatch listed (:class:`QualityMismatch`).
@@ -492,7 +504,10 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     specs = find_sources(cat_path, dict(sources or {}), recipe)
     inputs = {"quality": str(qdir.resolve()), "catalog": str(cat_path.resolve()),
               "sources": {k: {"format": v.get("format"), "path": v.get("path")} for k, v in sorted(specs.items())}}
-    chash = config_hash(cfg, inputs)
+    # a rescored quality folder or a new catalog under the same paths is another input
+    stamp = {p.name: [p.stat().st_size, p.stat().st_mtime_ns] for p in
+             [qdir / "chunks.parquet", qdir / "values.parquet", qdir / "episodes.parquet", cat_path] if p.is_file()}
+    chash = config_hash(cfg, {**inputs, "stamp": stamp})
     if out.exists():
         old = _read_manifest(out)
         if not overwrite:
