@@ -50,6 +50,7 @@ def world(tmp_path_factory):
     outs["episodes"] = run_filter(q, base / "episodes", FilterConfig(rule="episodes", top=0.5))
     outs["awr"] = run_filter(q, base / "awr", FilterConfig(rule="awr", tau=10, clip=2.0))
     outs["topw"] = run_filter(q, base / "topw", FilterConfig(mode="weights"))
+    outs["merge"] = run_filter(q, base / "merge", FilterConfig(merge="robosuite", datasets=("v30", "v21")))
     return {"base": base, "q": q, "reports": outs}
 
 
@@ -218,6 +219,23 @@ def test_lerobot_opens_every_output_and_frames_match_source(world):
                     probes.append({"index": e["dataset_from_index"] + off, "videos": {vkey: [path, ts]}})
             jobs.append({"root": str(root), "probes": probes})
             expect[str(root)] = len(eps)
+    # the merged dataset: v21's runs then v30's (κ over those two datasets only)
+    mrep = world["reports"]["merge"]
+    runs = [("v21", r) for r in _expected_runs(qdf, "v21", mrep["kappa"])] + \
+        [("v30", r) for r in _expected_runs(qdf, "v30", mrep["kappa"])]
+    root = world["base"] / "merge" / "robosuite"
+    eps = _episodes(root)
+    assert len(eps) == len(runs)
+    probes = []
+    for j in list(range(len(eps)))[:: max(1, len(eps) // 8)]:
+        name, (key, ei, a, b) = runs[j]
+        e = eps[j]
+        assert e["length"] == b - a
+        for off in sorted({0, e["length"] // 2, e["length"] - 1}):
+            path, ts = _src_video(name, ei, a + off)
+            probes.append({"index": e["dataset_from_index"] + off, "videos": {KEY: [path, ts]}})
+    jobs.append({"root": str(root), "probes": probes})
+    expect[str(root)] = len(eps)
     res = lerobot_probe(jobs)
     for root, r in res.items():
         assert r["num_episodes"] == expect[root], root
@@ -341,10 +359,10 @@ def test_rerun_same_config_is_a_no_op_and_other_config_refuses(world, tmp_path):
 def test_merge_v30_and_v21_into_one_dataset(world, tmp_path):
     from curate.stage import StageError
 
-    rep = run_filter(world["q"], tmp_path / "m", FilterConfig(merge="robosuite", datasets=("v30", "v21")))
+    rep = world["reports"]["merge"]
     d = rep["datasets"]["robosuite"]
     assert d["merged_from"] == ["v21", "v30"] and d["bytes_reencoded"] == 0
-    root = tmp_path / "m" / "robosuite"
+    root = world["base"] / "merge" / "robosuite"
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["total_frames"] == d["frames_kept_by_rule"]
     eps = _episodes(root)
