@@ -191,7 +191,9 @@ def test_lerobot_opens_every_output_and_frames_match_source(world):
     qdf = _quality(world["q"])
     jobs = []
     expect = {}
-    for run in ("top", "binary", "episodes", "topw", "awr"):
+    # every writer path: cut (top, binary), whole episodes re-written (awr on v2.1 / RoboReward),
+    # the linked v3.0 source (awr on v3.0), merged (below); "episodes"/"topw" use the same paths
+    for run in ("top", "binary", "awr"):
         rep = world["reports"][run]
         for name in ("v30", "v21", "rr"):
             root = world["base"] / run / name
