@@ -806,7 +806,15 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         if sti.min(initial=0) < 0 or sti.max(initial=-1) >= len(src.task_names) or \
                 any(x is None for x in src.task_names[np.unique(sti)]):
             raise CutError(f"{src.name}: data rows carry task_index values missing from the tasks table")
-        u, first, inv = np.unique(sti, return_index=True, return_inverse=True)
+        # small integers: first use and compaction without sorting the 10M-row column
+        K = len(src.task_names)
+        firsts = np.full(K, M, np.int64)
+        firsts[sti[::-1]] = np.arange(M - 1, -1, -1)  # the last write per index is its first row
+        u = np.flatnonzero(firsts < M)
+        first = firsts[u]
+        lookup = np.full(K, -1, np.int64)
+        lookup[u] = np.arange(len(u))
+        inv = lookup[sti]
         names = src.task_names[u].astype(str)
     else:
         sti = np.asarray(src.ep_task, dtype=object)[seg_ep].astype(str)
@@ -824,7 +832,11 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
     row_task = rank[name_of][inv].astype(np.int64)
     seg_task = row_task[ep_from]  # the episode's first frame's task
     T = len(tasks)
-    pair = np.unique(row_seg * T + row_task)  # distinct (episode, task), episode-major
+    code = row_seg * T + row_task
+    change = np.empty(M, bool)
+    change[0] = True
+    np.not_equal(code[1:], code[:-1], out=change[1:])
+    pair = np.unique(code[change])  # distinct (episode, task), episode-major (sorting runs, not rows)
     pair_seg, pair_task = pair // T, pair % T
     ep_tasks = pa.ListArray.from_arrays(
         pa.array(np.searchsorted(pair_seg, np.arange(S + 1)).astype(np.int32)),
