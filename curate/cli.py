@@ -188,7 +188,8 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, overrides):
 @click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
 @click.option("--catalog", type=click.Path(exists=True), default=None,
               help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
-                   "inputs.catalog, else QUALITY_DIR/../ingest/episodes.parquet.")
+                   "inputs.catalog / inputs.ingest (what curate score records), else "
+                   "QUALITY_DIR/../ingest/episodes.parquet.")
 @click.option("--source", "source_roots", multiple=True, metavar="NAME=PATH",
               help="Source root of a dataset (overrides the ingest manifest / recipe).")
 @click.option("--recipe", type=click.Path(exists=True, dir_okay=False), default=None,
