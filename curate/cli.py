@@ -418,6 +418,21 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     click.echo(f"report: {page}", err=True)
 
 
+@command("demo")
+@click.option("--out", type=click.Path(file_okay=False), default="out/demo", show_default=True,
+              help="Everything the demo writes goes here.")
+@click.option("--quick", is_flag=True, help="A third of the episodes (a smoke run; metrics are noisier).")
+@set_option
+def demo_cmd(g: Globals, out, quick, overrides):
+    """The whole path on the embedded data: synth -> ingest -> train -> score -> bench -> filter -> report."""
+    from .stages.demo import format_summary, run_demo
+
+    start_ray(g)
+    summary = run_demo(Path(out), opts=run_options(g), overrides=list(overrides), quick=quick,
+                       echo=(lambda s: None) if g.verbosity < 0 else (lambda s: click.echo(s, err=True)))
+    click.echo(format_summary(summary))
+
+
 def _run(stage, g: Globals) -> StageReport:
     from .stage import run_stage
 

@@ -1,0 +1,49 @@
+# `curate demo`: the whole path on the embedded synthetic data (curate.synth), on a CPU.
+# A tiny WVM is trained on expert episodes only (rewinding supplies the plateaus and the
+# descents) and scored on a held-out mix of expert, hesitation and retry episodes.
+# `curate demo --out DIR` puts every path below under DIR (data in DIR/data/<source name>).
+output: out/demo
+seed: 0
+resolution: [64, 64]
+demo:
+  train_dataset: expert
+  eval_dataset: evalset
+  train_data: {episodes: 48, seed: 0, fps: 10, types: [expert]}
+  eval_data: {episodes: 24, seed: 1, fps: 10, types: [expert, hesitation, retry]}
+sources:
+  - name: expert
+    format: lerobot
+    path: out/demo/data/expert
+    fps: 10
+    embodiment: synth_arm
+    action_chunk: 10
+    progress_labels: progress.parquet
+  - name: evalset
+    format: lerobot
+    path: out/demo/data/evalset
+    fps: 10
+    embodiment: synth_arm
+    action_chunk: 10
+    progress_labels: progress.parquet
+    holdout: {rule: all}          # the whole set is held out (pool = eval): never trained on
+ingest: {episodes_per_shard: 16}
+encode:
+  window_stride: 1
+  rewind_ratio: 0.5
+  plateau_ratio: 0.1
+  vae_mode: window
+  shard_max_samples: 500
+model:
+  preset: wvm-tiny
+  vae: vae-small
+  text: text-tiny
+  lam: 1.0
+  prefix_p: 0.5
+train:
+  steps: 2000
+  batch_size: 32
+  lr: 1.0e-3
+  warmup_steps: 100
+  checkpoint_every: 500
+  threads: 1
+  val_every: 0
