@@ -91,8 +91,10 @@ class EncodeStage(Stage):
 
     def config(self) -> dict:
         enc = {k: v for k, v in self.enc.items() if k not in ("gpus_per_worker", "cpus_per_worker", "max_workers")}
+        man = self.ingest_dir / "_manifest.json"
+        ingest_hash = json.loads(man.read_text()).get("config_hash") if man.exists() else None
         return {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
-                "resolution": list(self.recipe.get("resolution", []))}
+                "resolution": list(self.recipe.get("resolution", [])), "ingest_config_hash": ingest_hash}
 
     # ------------------------------------------------------------------ plan
     def _save_encoders(self) -> dict:

@@ -58,7 +58,7 @@ TRAIN_DEFAULTS = {
     "steps": 1000, "batch_size": 32, "grad_accum": 1, "lr": 1e-4, "warmup_steps": 500,
     "min_lr_ratio": 0.1, "betas": [0.9, 0.95], "weight_decay": 0.0, "grad_clip": 1.0,
     "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
-    "workers": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
+    "workers": 1, "cpus_per_worker": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
     "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
 }
 MODEL_DEFAULTS = {
@@ -648,7 +648,7 @@ def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dic
     trainer = TorchTrainer(
         _ray_loop, train_loop_config={"recipe": recipe, "out_dir": str(out.resolve()), "quiet": quiet},
         scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu,
-                                     resources_per_worker={"CPU": float(t.get("cpus_per_worker", 1))}),
+                                     resources_per_worker={"CPU": float(t["cpus_per_worker"])}),
         run_config=RunConfig(name="curate-train", storage_path=str((out / "_ray").resolve())))
     trainer.fit()
     rows = read_log(out / "log.jsonl")
