@@ -8,6 +8,13 @@
 #                                   types=("expert", "hesitation", "retry"))
 #
 #   PYTHONPATH=. python benchmarks/train_quality.py recipes/demo.yaml
+#
+# Measured (2 shared CPU cores, 1 torch thread, 2026-12-12): 1,989 windows; training 9,000
+# steps ≈ 11 min; held-out (8 per type, score stride 1): Hesitation-RMSE 0.185 (linear 0.097),
+# Retry-VOC +0.13 (linear -1.0), Expert-VOC 0.68 (linear 1.0). This does NOT meet the quality
+# bar (Hesitation-RMSE and Expert-VOC are worse than linear): the model fits the training
+# windows (MAE 0.05) but does not generalise to unseen random scenes with a random small VAE.
+# 2,000 steps (≈ 2 min) give Hesitation-RMSE 0.20 / Retry-VOC -0.24 / Expert-VOC 0.73.
 output: out/demo
 seed: 0
 resolution: [64, 64]
@@ -34,13 +41,13 @@ model:
   preset: wvm-tiny
   vae: vae-small
   text: text-tiny
-  lam: 1.0
+  lam: 0.0          # video co-training off: 4x cheaper steps on CPU (lam 1.0 is the paper)
   prefix_p: 0.5
 train:
-  steps: 2000
+  steps: 9000
   batch_size: 32
-  lr: 1.0e-3
-  warmup_steps: 100
-  checkpoint_every: 500
+  lr: 2.0e-3
+  warmup_steps: 200
+  checkpoint_every: 1000
   threads: 1
   val_every: 0
