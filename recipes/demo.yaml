@@ -14,7 +14,7 @@
 # Retry-VOC +0.13 (linear -1.0), Expert-VOC 0.68 (linear 1.0). This does NOT meet the quality
 # bar (Hesitation-RMSE and Expert-VOC are worse than linear): the model fits the training
 # windows (MAE 0.05) but does not generalise to unseen random scenes with a random small VAE.
-# 2,000 steps (≈ 2 min) give Hesitation-RMSE 0.20 / Retry-VOC -0.24 / Expert-VOC 0.73.
+# 2,500 steps (≈ 3 min, score stride 2): Hesitation-RMSE 0.20 / Retry-VOC -0.24 / Expert-VOC 0.73.
 output: out/demo
 seed: 0
 resolution: [64, 64]
