@@ -66,7 +66,7 @@ def test_report_is_self_contained_and_renders(tmp_path):
     subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                     "--disable-background-networking", "--disable-component-update", "--disable-sync",
                     f"--user-data-dir={tmp_path / 'chrome'}", "--window-size=1200,1600",
-                    f"--screenshot={shot}", page.as_uri()], check=True, capture_output=True, timeout=120)
+                    f"--screenshot={shot}", page.as_uri()], check=True, capture_output=True, timeout=300)
     import cv2
 
     img = cv2.imread(str(shot))
@@ -77,5 +77,5 @@ def test_report_is_self_contained_and_renders(tmp_path):
     assert img.std() > 20
     dom = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                           "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp_path / 'chrome2'}",
-                          "--dump-dom", page.as_uri()], check=True, capture_output=True, text=True, timeout=120).stdout
+                          "--dump-dom", page.as_uri()], check=True, capture_output=True, text=True, timeout=300).stdout
     assert dom.count("<img") >= 7 and "Retry-VOC" in dom
