@@ -41,21 +41,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-CODEBASE_VERSION = "v3.0"
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-DEFAULT_FEATURES = {
-    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-    "index": {"dtype": "int64", "shape": [1], "names": None},
-    "task_index": {"dtype": "int64", "shape": [1], "names": None},
-}
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-QKEYS = ("q01", "q10", "q50", "q90", "q99")
-STAT_KEYS = ("min", "max", "mean", "std", "count") + QKEYS
+# one definition of the v3.0 layout, shared with the encoding writer
+from .writer import (CODEBASE_VERSION, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH, QUANTILES, STAT_KEYS,  # noqa: F401
+                     VIDEO_PATH)
+
+DEFAULT_COLUMNS = tuple(DEFAULT_FEATURES)
+
+QKEYS = STAT_KEYS[5:]
 QUANTILE_ROWS = 256  # per-episode quantiles from at most this many evenly spaced frames
 EPISODE_QUANTILE_BUDGET = 20_000_000  # per-episode quantiles only while sampled rows x dims stay below
 GLOBAL_QUANTILE_ROWS = 1_000_000  # stats.json quantiles: exact up to this many kept frames, else strided

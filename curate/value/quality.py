@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .metrics import spearman  # noqa: F401  (one Spearman for the bench and the tables)
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -32,27 +34,6 @@ class Segment:
     start: int  # inclusive frame index (scoring fps)
     end: int  # inclusive
     confidence: float
-
-
-def _ranks(x: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x), np.float64)
-    ranks[order] = np.arange(len(x), dtype=np.float64)
-    # average ranks over ties
-    vals, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
-    sums = np.bincount(inv, weights=ranks)
-    return (sums / counts)[inv]
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation; NaN when either side is constant (undefined, not 0)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if len(a) < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return float("nan")
-    ra, rb = _ranks(a), _ranks(b)
-    ra -= ra.mean()
-    rb -= rb.mean()
-    return float((ra * rb).sum() / np.sqrt((ra * ra).sum() * (rb * rb).sum()))
 
 
 def _smooth(v: np.ndarray, k: int) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Open a filtered dataset with the real lerobot (separate environment, subprocess).
 
-The interpreter: ``$CURATE_LEROBOT_PYTHON``, else ``<repo>/.venv-lerobot/bin/python`` (CI),
-else ``/work/venv-lerobot/bin/python`` (this workstation). Tests skip, with the reason,
-only when none exists.
+The interpreter is the one ``tests/lerobot_compat.py`` finds (``$CURATE_LEROBOT_PY[THON]``,
+else ``<repo>/.venv-lerobot``, which CI installs). Tests skip, with the reason, only when
+it does not exist.
 """
 from __future__ import annotations
 
@@ -14,16 +14,13 @@ from pathlib import Path
 
 import pytest
 
+from tests.lerobot_compat import LEROBOT_PY
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 def lerobot_python() -> Path | None:
-    cands = [os.environ.get("CURATE_LEROBOT_PYTHON"), str(REPO / ".venv-lerobot" / "bin" / "python"),
-             "/work/venv-lerobot/bin/python"]
-    for c in cands:
-        if c and Path(c).exists():
-            return Path(c)
-    return None
+    return LEROBOT_PY if LEROBOT_PY.exists() else None
 
 
 # For every probe: the item LeRobotDataset returns for the output index, and the source
