@@ -16,6 +16,8 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+if os.environ["MUJOCO_GL"] == "osmesa":
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import logging
 
@@ -27,6 +29,9 @@ TASKS = {
     "PickPlaceCan": ("PickPlaceCan", "Can", "pick up the can and place it in the bin"),
 }
 CONTROL_FREQ = 20  # Hz; one recorded frame per control step (fps = 20)
+# MuJoCo timestep: 5 ms instead of robosuite's 2 ms -> 10 physics substeps per control step
+# instead of 25 (about 2.5x faster on CPU; the oracle's grasps stay reliable).
+SIM_TIMESTEP = 0.005
 
 STATE_NAMES = (
     [f"eef_pos_{a}" for a in "xyz"] + [f"eef_quat_{a}" for a in "xyzw"] + ["gripper_q0", "gripper_q1"]
@@ -46,6 +51,9 @@ def _quiet_robosuite() -> None:
 def make_env(task: str, horizon: int = 400):
     """A robosuite env for ``task`` (Lift | PickPlaceCan) with the default Panda OSC_POSE controller."""
     _quiet_robosuite()
+    import robosuite.macros as macros
+
+    macros.SIMULATION_TIMESTEP = SIM_TIMESTEP
     import robosuite as suite
     from robosuite.controllers import load_composite_controller_config
 
