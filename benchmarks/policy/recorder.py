@@ -33,9 +33,9 @@ def features() -> dict:
     }
 
 
-def run_oracle_episode(env, task: str, mode: str, rng: np.random.Generator, render=None):
-    """One oracle episode from a fresh reset. Returns dict(states, actions, frames, success, m, n, T)."""
-    obs = env.reset()
+def run_oracle_episode(env, task: str, mode: str, rng: np.random.Generator, render=None, seed: int = 0):
+    """One oracle episode from a reset seeded with ``seed``. Returns dict(states, actions, frames, success, m, n, T)."""
+    obs = sim.reset_seeded(env, seed)
     goal = sim.goal_position(env, task)
     orc = oracle_mod.Oracle(task, mode, rng, goal=goal)
     states, actions, frames = [], [], []
@@ -67,16 +67,14 @@ def record(root: str | Path, task: str, modes: list[str], seed: int, res: int = 
     env = env or sim.make_env(task, horizon=ORACLE_HORIZON[task] + 10)
     render = sim.FastRenderer(env, res, res)
     rng = np.random.default_rng(seed)
-    env.seed = None
-    np.random.seed(seed)  # robosuite's placement sampler draws from numpy's global rng
     instr = sim.TASKS[task][2]
     writer = LeRobotV3Writer(root, fps=sim.CONTROL_FREQ, features=features(), video_keys={VIDEO_KEY: (res, res)},
                              robot_type="panda", codec=codec, overwrite=True)
     anns, failed, t_sim, t_enc, frames_total = [], 0, 0.0, 0.0, 0
-    for mode in modes:
+    for k, mode in enumerate(modes):
         for _try in range(5):
             t0 = time.perf_counter()
-            ep = run_oracle_episode(env, task, mode, rng, render)
+            ep = run_oracle_episode(env, task, mode, rng, render, seed=seed * 100_000 + k * 10 + _try)
             t_sim += time.perf_counter() - t0
             ok = ep["success"] and (mode == "expert" or (ep["m"] is not None and ep["n"] is not None
                                                           and 0 < ep["m"] < ep["n"] < ep["T"] - 1))

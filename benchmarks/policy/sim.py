@@ -68,6 +68,13 @@ def make_env(task: str, horizon: int = 400):
     return env
 
 
+def reset_seeded(env, seed: int) -> dict:
+    """Reset with a fixed seed: robosuite draws object placements and joint noise from
+    ``env.rng`` (shared by reference with its placement samplers), so reseed it in place."""
+    env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
+    return env.reset()
+
+
 def goal_position(env, task: str) -> np.ndarray:
     """Where the object must go: 0.25 m above its start for Lift (height only matters),
     the can's bin placement for PickPlaceCan."""
