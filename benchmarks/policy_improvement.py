@@ -87,7 +87,8 @@ def build_data(out: Path, task: str, args, timings: dict) -> tuple[Path, Path]:
 def get_values(task: str, sub: Path, exp: Path, out: Path, args) -> tuple[np.ndarray, str]:
     if args.value == "oracle":
         return curation.oracle_values(sub), ORACLE_LABEL
-    v = curation.wvm_values(sub, exp, out / "wvm" / task)
+    v, _q = curation.wvm_values(sub, exp, out / "wvm" / task, args.wvm_train_recipe, args.wvm_score_recipe,
+                                args.wvm_checkpoint)
     return v, "WVM (curate train on the expert set, curate score)"
 
 
@@ -178,12 +179,23 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=2000, help="BC gradient steps (same for every variant)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--exec-steps", type=int, default=5, help="actions of each H=10 chunk executed open loop")
+    p.add_argument("--filter", choices=["curate", "standin"], default="curate",
+                   help="curate: curate ingest + curate filter (real CLI); standin: benchmarks/policy/curation.py writes the same layout")
+    p.add_argument("--curate-cli", default=os.environ.get("CURATE_CLI", "curate"),
+                   help="how to call the curate CLI (an environment with curate's dependencies), "
+                        "e.g. '/work/venv/bin/python -m curate.cli'")
+    p.add_argument("--wvm-train-recipe", default=None, help="--value wvm: recipe whose sources are the expert set")
+    p.add_argument("--wvm-score-recipe", default=None, help="--value wvm: recipe whose sources are the suboptimal set")
+    p.add_argument("--wvm-checkpoint", default=None, help="--value wvm: skip training, score with this checkpoint")
     p.add_argument("--quick", action="store_true", help="smoke run: 6 demos, 2 experts, 1 seed, 3 episodes, 200 steps")
     args = p.parse_args(argv)
     if args.quick:
         args.n_sub, args.n_expert, args.seeds, args.episodes, args.steps = 6, 2, 1, 3, 200
+    import shlex
+
     import torch
     torch.set_num_threads(1)
+    curation.CURATE = shlex.split(args.curate_cli)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
@@ -204,12 +216,21 @@ def main(argv=None) -> int:
         seg[task] = seg_stats(sub, values)
         log(f"{task}: values from {value_label}; {seg[task]}")
         dirs = {}
+        quality = None
+        t0 = time.perf_counter()
+        if args.filter == "curate":
+            work = out / "curate" / task
+            curation.ingest(sub, work, log=log)
+            if args.value == "oracle":   # stand-in tables in curate score's schema
+                quality = curation.write_quality(sub, values, work, value_label)
+            else:
+                quality = out / "wvm" / task / "sub" / "quality"
         for v in args.variants:
             dest = out / "curated" / f"{task}_{v}"
-            s = curation.curate_variant(sub, dest, values, v, use_cli=False if args.value == "oracle" else None,
-                                        quality=out / "wvm" / task / "quality" if args.value == "wvm" else None)
+            s = curation.curate_variant(sub, dest, values, v, quality=quality)
             dirs[v] = Path(s["path"])
             log(f"{task}/{v}: {s}")
+        timings.setdefault("curation_s", {})[task] = round(time.perf_counter() - t0, 1)
         env = sim.make_env(task, horizon=evaluate.EVAL_HORIZON[task] + 20)
         for seed in range(args.seeds):
             for v in args.variants:

@@ -1,6 +1,6 @@
 """State-based behaviour cloning with action chunks (H = 10), trained from a LeRobot v3.0
 directory exactly as a trainer would see ``curate filter``'s output: the data parquet files
-plus the optional ``weights.parquet`` sidecar (``index, weight``) joined on the global
+plus the optional ``sample_weights.parquet`` sidecar (``index, weight``) joined on the global
 ``index`` (frames without a weight row get 1.0).
 
 Loss (paper Appendix E): per-sample chunk MSE ℓ_i (padded steps past the episode end are
@@ -23,6 +23,9 @@ from curate.value.advantage import weighted_bc_loss
 from .curation import read_frames
 
 
+SIDECARS = ("sample_weights.parquet", "weights.parquet")  # curate filter's name first, DESIGN.md's second
+
+
 @dataclass
 class ChunkData:
     states: np.ndarray    # [N, S]
@@ -38,7 +41,7 @@ def load_chunks(root: str | Path, H: int = 10) -> ChunkData:
     fr = read_frames(root)
     n = len(fr["index"])
     w = np.ones(n, np.float32)
-    side = root / "weights.parquet"
+    side = next((root / n for n in SIDECARS if (root / n).exists()), root / SIDECARS[0])
     if side.exists():
         t = pq.read_table(side).to_pydict()
         lut = dict(zip(t["index"], t["weight"]))

@@ -14,11 +14,14 @@ the dataset's global ``index``):
 Curation (``curate_variant``): ``vanilla`` (the source dataset, no sidecar), ``binary``
 (keep Δ ≥ 0), ``top`` (keep the top 70 % of chunks by Δ, one κ over the training set) and
 ``awr`` (all frames, w = min(exp(τΔ), δ)).  When ``curate filter`` exists it is called;
-otherwise ``standin_filter`` writes the layout DESIGN.md §8 specifies for it: a LeRobot
-v3.0 dataset whose episodes are the kept runs (video entries point into the source video
-files, no re-encode) plus ``progress.parquet`` (index, episode_index, frame_index,
-progress_dense) and ``weights.parquet`` (index, weight) keyed by the *output* dataset's
-global ``index``.  The trainer only ever sees the output directory.
+the default path is the real one: ``curate ingest`` (catalog) -> the per-frame values written
+as ``quality/{values,chunks,episodes}.parquet`` in ``curate score``'s schema (for the
+oracle stand-in; ``curate score`` writes them itself for the WVM) -> ``curate filter``,
+which writes a LeRobot v3.0 dataset (kept runs as episodes for binary/top, the whole
+source for awr) with ``sample_weights.parquet`` (index, weight) and ``wvm_progress.parquet``
+keyed by the output dataset's global ``index``.  ``standin_filter`` is a fallback that
+writes the same layout without the curate CLI (``--filter standin``).  The trainer only
+ever sees the output directory.
 """
 from __future__ import annotations
 
@@ -83,35 +86,39 @@ def oracle_values(root: str | Path) -> np.ndarray:
     return v
 
 
-def _have_command(name: str) -> bool:
-    try:
-        r = subprocess.run(["curate", name, "--help"], capture_output=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return r.returncode == 0
-
-
 def wvm_values(sub_root: str | Path, expert_root: str | Path, workdir: str | Path,
-               train_args: list[str] | None = None, score_args: list[str] | None = None) -> np.ndarray:
-    """Train a small WVM on the expert set with ``curate train`` and score the suboptimal
-    set with ``curate score``; returns per-frame values aligned with read_frames(sub_root).
+               train_recipe: str | Path | None = None, score_recipe: str | Path | None = None,
+               checkpoint: str | Path | None = None) -> tuple[np.ndarray, Path]:
+    """The WVM value source: ``curate train TRAIN_RECIPE`` (its sources: the expert set) and
+    ``curate score SCORE_RECIPE --checkpoint CKPT`` (its sources: the suboptimal set), then
+    ``quality/values.parquet`` aligned with read_frames(sub_root).  Returns (values, quality dir);
+    the quality dir goes straight to ``curate filter``.
 
-    Command lines follow DESIGN.md §1 (``curate train`` / ``curate score DATA --out``);
-    adjust ``train_args`` / ``score_args`` once the encode/score branches settle them."""
+    NOT EXERCISED YET: ``curate train`` / ``curate score`` live on the encode / score branches
+    and are recipe driven; this raises CurateCommandMissing until they are merged here."""
     for cmd in ("train", "score"):
         if not _have_command(cmd):
             raise CurateCommandMissing(f"`curate {cmd}` is not available on this branch yet")
+    if train_recipe is None or score_recipe is None:
+        raise CurateCommandMissing("wvm_values needs a train recipe (expert set) and a score recipe (suboptimal set)")
     workdir = Path(workdir)
-    ckpt = workdir / "wvm"
-    subprocess.run(["curate", "train", "--source", f"lerobot:{expert_root}", "--out", str(ckpt),
-                    *(train_args or [])], check=True)
-    q = workdir / "quality"
-    subprocess.run(["curate", "score", "--source", f"lerobot:{sub_root}", "--checkpoint", str(ckpt),
-                    "--out", str(q), *(score_args or [])], check=True)
-    vals = pq.read_table(q / "values.parquet").to_pydict()
+    if checkpoint is None:
+        curate_cli("train", str(train_recipe), "--out", str(workdir / "expert"))
+        checkpoint = workdir / "expert" / "train"
+    curate_cli("score", str(score_recipe), "--checkpoint", str(checkpoint), "--out", str(workdir / "sub"))
+    q = workdir / "sub" / "quality"
+    vals = pq.read_table(q / "values.parquet", columns=["index", "value"]).to_pydict()
     by_index = dict(zip(vals["index"], vals["value"]))
     fr = read_frames(sub_root)
-    return np.array([by_index[int(i)] for i in fr["index"]], np.float64)
+    return np.array([by_index[int(i)] for i in fr["index"]], np.float64), q
+
+
+def _have_command(name: str) -> bool:
+    try:
+        r = subprocess.run([*(CURATE or ["curate"]), name, "--help"], capture_output=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
 
 
 # --------------------------------------------------------------------------- weights
@@ -190,9 +197,9 @@ def standin_filter(src: str | Path, out: str | Path, values: np.ndarray, variant
     writer.finalize()
     cat = lambda rows, k: np.concatenate([r[k] for r in rows]) if rows else np.zeros(0)
     pq.write_table(pa.table({k: cat(prog_rows, k) for k in ("index", "episode_index", "frame_index", "progress_dense")}),
-                   out / "progress.parquet")
+                   out / "wvm_progress.parquet")
     pq.write_table(pa.table({"index": cat(weight_rows, "index").astype(np.int64),
-                             "weight": cat(weight_rows, "weight").astype(np.float32)}), out / "weights.parquet")
+                             "weight": cat(weight_rows, "weight").astype(np.float32)}), out / "sample_weights.parquet")
     summary = {"variant": variant, "src_frames": int(len(values)), "kept_frames": int(kept_frames),
                "episodes": runs, "mean_weight": float(w.mean()), "filter": "stand-in (benchmarks/policy/curation.py)",
                **params}
@@ -200,21 +207,91 @@ def standin_filter(src: str | Path, out: str | Path, values: np.ndarray, variant
     return summary
 
 
+CURATE = None  # argv prefix of the curate CLI; set by the benchmark (e.g. [python, -m, curate.cli])
+
+
+def curate_cli(*args: str, log=None) -> None:
+    cmd = [*(CURATE or ["curate"]), *args]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if log:
+        log(f"$ {' '.join(cmd)}\n{(r.stderr or '').strip()[-800:]}")
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
+
+
+def ingest(src: str | Path, workdir: str | Path, log=None) -> Path:
+    """``curate ingest`` of the suboptimal dataset: the catalog ``curate filter`` needs."""
+    workdir = Path(workdir)
+    cat = workdir / "ingest" / "episodes.parquet"
+    if not cat.exists():
+        curate_cli("ingest", "--source", f"lerobot:{Path(src).resolve()}", "--out", str(workdir.resolve()),
+                   "--num-cpus", "1", log=log)
+    return cat
+
+
+def write_quality(src: str | Path, values: np.ndarray, workdir: str | Path, value_label: str,
+                  h: int = H) -> Path:
+    """Per-frame ``values`` (aligned with read_frames(src)) as ``workdir/quality/`` tables in
+    ``curate score``'s schema (values, chunks with Δ over chunk length h, episodes), keyed by
+    the catalog's episode keys.  Used for the oracle stand-in only; a real run uses the
+    tables ``curate score`` writes."""
+    workdir = Path(workdir)
+    cat = pq.read_table(workdir / "ingest" / "episodes.parquet").to_pylist()
+    key_of = {int(r["episode_index"]): r for r in cat}
+    fr = read_frames(src)
+    d = frame_deltas(src, values, h)
+    ds = cat[0]["dataset"]
+    ekey = np.array([key_of[int(e)]["episode_key"] for e in fr["episode_index"]], object)
+    q = workdir / "quality"
+    q.mkdir(parents=True, exist_ok=True)
+    fps = float(cat[0]["source_fps"])
+    base = {"dataset": pa.array([ds] * len(d), pa.string()), "episode_key": pa.array(ekey.tolist(), pa.string()),
+            "episode_index": pa.array(fr["episode_index"], pa.int64()),
+            "frame_index": pa.array(fr["frame_index"], pa.int64()), "index": pa.array(fr["index"], pa.int64())}
+    md = {b"curate.provenance": json.dumps({"model": value_label, "stand_in": True}).encode()}
+    pq.write_table(pa.table({**base, "timestamp": pa.array(fr["frame_index"] / fps, pa.float64()),
+                             "value": pa.array(values, pa.float32()),
+                             "value_std": pa.array(np.zeros(len(d)), pa.float32())}).replace_schema_metadata(md),
+                   q / "values.parquet")
+    pq.write_table(pa.table({**base, "chunk": pa.array(np.full(len(d), h), pa.int64()),
+                             "delta": pa.array(d, pa.float32())}).replace_schema_metadata(md), q / "chunks.parquet")
+    rows = []
+    for e in sorted(key_of):
+        v = values[fr["episode_index"] == e]
+        rows.append({"dataset": ds, "episode_key": key_of[e]["episode_key"], "episode_index": e,
+                     "n_frames": len(v), "n_source_frames": len(v), "fps": fps, "source_fps": fps,
+                     "final_value": float(v[-1]), "max_value": float(v.max()), "mean_value": float(v.mean()),
+                     "quality": float(v[-1])})
+    pq.write_table(pa.Table.from_pylist(rows), q / "episodes.parquet")
+    (q / "_manifest.json").write_text(json.dumps({"stage": "score", "status": "done", "stand_in": value_label,
+                                                  "inputs": {"catalog": str((workdir / "ingest").resolve())}}))
+    return q
+
+
+def run_filter(quality: str | Path, out: str | Path, variant: str, log=None) -> Path:
+    """``curate filter`` for one variant; returns the filtered dataset's directory."""
+    flag = {"binary": ["--binary"], "top": ["--top", str(TOP)],
+            "awr": ["--awr", "--tau", str(TAU), "--clip", str(CLIP)]}[variant]
+    out = Path(out)
+    curate_cli("filter", str(quality), *flag, "--out", str(out), "--overwrite", log=log)
+    dirs = [p for p in out.iterdir() if (p / "meta/info.json").exists()]
+    if len(dirs) != 1:
+        raise RuntimeError(f"expected one filtered dataset under {out}, found {dirs}")
+    return dirs[0]
+
+
 def curate_variant(src: str | Path, out: str | Path, values: np.ndarray, variant: str,
-                   use_cli: bool | None = None, quality: str | Path | None = None) -> dict:
-    """Produce the training directory of one variant. ``vanilla`` is the source itself.
-    With ``use_cli`` (default: when `curate filter` exists and a quality dir is given) the
-    real ``curate filter`` runs on the score stage's output."""
+                   quality: str | Path | None = None, log=None) -> dict:
+    """The training directory of one variant. ``vanilla`` is the source itself; with a
+    ``quality`` dir the real ``curate filter`` runs on it, otherwise the stand-in filter."""
     if variant == "vanilla":
         return {"variant": "vanilla", "path": str(src), "kept_frames": int(len(values)), "filter": "none"}
-    if use_cli is None:
-        use_cli = quality is not None and _have_command("filter")
-    if use_cli:
-        flag = {"binary": ["--binary"], "top": ["--top", str(TOP)], "awr": ["--awr"]}[variant]
-        if Path(out).exists():
-            shutil.rmtree(out)
-        subprocess.run(["curate", "filter", str(quality), *flag, "--out", str(out)], check=True)
-        return {"variant": variant, "path": str(out), "filter": "curate filter"}
+    if quality is not None:
+        d = run_filter(quality, out, variant, log=log)
+        rep = json.loads((Path(out) / "filter_report.json").read_text())
+        kept = len(read_frames(d)["index"])
+        return {"variant": variant, "path": str(d), "kept_frames": kept, "src_frames": int(len(values)),
+                "filter": "curate filter", "kappa": rep.get("kappa"), "mode": rep.get("mode")}
     s = standin_filter(src, out, values, variant)
     s["path"] = str(out)
     return s

@@ -62,10 +62,10 @@ def test_standin_filter_layout_and_weights(sub, tmp_path, variant):
     v = curation.oracle_values(root)
     d = curation.frame_deltas(root, v)
     out = tmp_path / variant
-    s = curation.curate_variant(root, out, v, variant, use_cli=False)
+    s = curation.curate_variant(root, out, v, variant, quality=None)
     fr = curation.read_frames(out)
-    prog = pq.read_table(out / "progress.parquet").to_pydict()
-    wt = pq.read_table(out / "weights.parquet").to_pydict()
+    prog = pq.read_table(out / "wvm_progress.parquet").to_pydict()
+    wt = pq.read_table(out / "sample_weights.parquet").to_pydict()
     assert list(prog) == ["index", "episode_index", "frame_index", "progress_dense"]
     assert list(wt) == ["index", "weight"]
     np.testing.assert_array_equal(wt["index"], fr["index"])
@@ -93,11 +93,11 @@ def test_standin_filter_layout_and_weights(sub, tmp_path, variant):
 def test_load_chunks_joins_sidecar_by_index_and_pads(sub, tmp_path):
     root, _ = sub
     v = curation.oracle_values(root)
-    curation.curate_variant(root, tmp_path / "awr", v, "awr", use_cli=False)
+    curation.curate_variant(root, tmp_path / "awr", v, "awr", quality=None)
     # shuffle the sidecar rows: the join must go by index, not by position
-    t = pq.read_table(tmp_path / "awr" / "weights.parquet")
+    t = pq.read_table(tmp_path / "awr" / "sample_weights.parquet")
     perm = np.random.default_rng(1).permutation(t.num_rows)
-    pq.write_table(t.take(perm), tmp_path / "awr" / "weights.parquet")
+    pq.write_table(t.take(perm), tmp_path / "awr" / "sample_weights.parquet")
     data = bc.load_chunks(tmp_path / "awr", H=10)
     d = curation.frame_deltas(root, v)
     np.testing.assert_allclose(data.weights, np.minimum(np.exp(10 * d), 2.0), rtol=1e-6)
