@@ -119,18 +119,23 @@ def summarise(runs: list[dict], tasks, variants, value_label: str, out: Path, me
             if not rs:
                 continue
             m, lo, hi = evaluate.mean_ci(rs)
+            ls = [r.get("mean_success_steps") for r in runs if r["task"] == task and r["variant"] == v]
+            ls = [x for x in ls if x is not None]
             table.append({"task": task, "variant": v, "mean": m, "ci_lo": lo, "ci_hi": hi, "seeds": len(rs),
-                          "per_seed": rs, "episodes_per_seed": runs[0]["episodes"]})
+                          "per_seed": rs, "episodes_per_seed": runs[0]["episodes"],
+                          "mean_success_steps": float(np.mean(ls)) if ls else None})
     res = {"value_source": value_label, "table": table, "runs": runs, **meta}
     (out / "results.json").write_text(json.dumps(res, indent=1))
     names = {"vanilla": "Vanilla BC", "binary": "Filtered BC (binary, Δ≥0)", "top": "Filtered BC (top 70%)",
              "awr": "AWR (τ=10, δ=2)"}
     lines = [f"Value source: **{value_label}**", "",
-             "| task | variant | success (mean) | 95% CI (t, over seeds) | seeds | per seed |",
-             "|---|---|---|---|---|---|"]
+             "| task | variant | success (mean) | 95% CI (t, over seeds) | seeds | per seed | steps to success |",
+             "|---|---|---|---|---|---|---|"]
     for r in table:
+        steps = "-" if r["mean_success_steps"] is None else f"{r['mean_success_steps']:.1f}"
+        per = ", ".join(f"{x:.2f}" for x in r["per_seed"])
         lines.append(f"| {r['task']} | {names[r['variant']]} | {r['mean']:.3f} | [{max(0, r['ci_lo']):.3f}, "
-                     f"{min(1, r['ci_hi']):.3f}] | {r['seeds']} | {', '.join(f'{x:.2f}' for x in r['per_seed'])} |")
+                     f"{min(1, r['ci_hi']):.3f}] | {r['seeds']} | {per} | {steps} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot(table, tasks, variants, value_label, out / "results.png", names)
     return res
