@@ -121,21 +121,36 @@ def summarise(runs: list[dict], tasks, variants, value_label: str, out: Path, me
             m, lo, hi = evaluate.mean_ci(rs)
             ls = [r.get("mean_success_steps") for r in runs if r["task"] == task and r["variant"] == v]
             ls = [x for x in ls if x is not None]
+            # paired by training seed (same seeds, same 50 initial states): variant - vanilla
+            base = {r["seed"]: r["success_rate"] for r in runs if r["task"] == task and r["variant"] == "vanilla"}
+            diffs = [r["success_rate"] - base[r["seed"]] for r in runs
+                     if r["task"] == task and r["variant"] == v and r["seed"] in base]
+            dm, dlo, dhi = evaluate.mean_ci(diffs) if diffs else (None, None, None)
+            outc = {}
+            for r in runs:
+                if r["task"] == task and r["variant"] == v:
+                    for k, n in (r.get("outcomes") or {}).items():
+                        outc[k] = outc.get(k, 0) + n
             table.append({"task": task, "variant": v, "mean": m, "ci_lo": lo, "ci_hi": hi, "seeds": len(rs),
                           "per_seed": rs, "episodes_per_seed": runs[0]["episodes"],
-                          "mean_success_steps": float(np.mean(ls)) if ls else None})
+                          "mean_success_steps": float(np.mean(ls)) if ls else None,
+                          "diff_vs_vanilla": dm, "diff_ci": [dlo, dhi], "outcomes": outc})
     res = {"value_source": value_label, "table": table, "runs": runs, **meta}
     (out / "results.json").write_text(json.dumps(res, indent=1))
     names = {"vanilla": "Vanilla BC", "binary": "Filtered BC (binary, Δ≥0)", "top": "Filtered BC (top 70%)",
              "awr": "AWR (τ=10, δ=2)"}
     lines = [f"Value source: **{value_label}**", "",
-             "| task | variant | success (mean) | 95% CI (t, over seeds) | seeds | per seed | steps to success |",
-             "|---|---|---|---|---|---|---|"]
+             "| task | variant | success (mean) | 95% CI (t, over seeds) | seeds | per seed | Δ vs vanilla (paired, 95% CI) | steps to success | failures: reach/lift/carry |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         steps = "-" if r["mean_success_steps"] is None else f"{r['mean_success_steps']:.1f}"
         per = ", ".join(f"{x:.2f}" for x in r["per_seed"])
+        dv = "-" if r["variant"] == "vanilla" or r["diff_vs_vanilla"] is None else \
+            f"{r['diff_vs_vanilla']:+.3f} [{r['diff_ci'][0]:+.3f}, {r['diff_ci'][1]:+.3f}]"
+        o = r["outcomes"]
+        fails = "-" if not o else f"{o.get('reach', 0)}/{o.get('lift', 0)}/{o.get('carry', 0)}"
         lines.append(f"| {r['task']} | {names[r['variant']]} | {r['mean']:.3f} | [{max(0, r['ci_lo']):.3f}, "
-                     f"{min(1, r['ci_hi']):.3f}] | {r['seeds']} | {per} | {steps} |")
+                     f"{min(1, r['ci_hi']):.3f}] | {r['seeds']} | {per} | {dv} | {steps} | {fails} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot(table, tasks, variants, value_label, out / "results.png", names)
     return res
@@ -162,9 +177,10 @@ def plot(table, tasks, variants, value_label, path, names):
         ax.bar(xs, ms, width, yerr=err, capsize=3, label=names[v], color=colors[j % len(colors)])
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 118)
+    ax.set_yticks(range(0, 101, 20))
     ax.set_title(f"BC on suboptimal demos -- values: {value_label}", fontsize=7)
-    ax.legend(fontsize=7, loc="upper left", ncols=2)
+    ax.legend(fontsize=6, loc="upper center", ncols=len(variants), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
@@ -192,11 +208,21 @@ def main(argv=None) -> int:
     p.add_argument("--wvm-train-recipe", default=None, help="--value wvm: recipe whose sources are the expert set")
     p.add_argument("--wvm-score-recipe", default=None, help="--value wvm: recipe whose sources are the suboptimal set")
     p.add_argument("--wvm-checkpoint", default=None, help="--value wvm: skip training, score with this checkpoint")
+    p.add_argument("--summarise-only", action="store_true", help="only rebuild the table/plot from runs.jsonl")
     p.add_argument("--quick", action="store_true", help="smoke run: 6 demos, 2 experts, 1 seed, 3 episodes, 200 steps")
     args = p.parse_args(argv)
     if args.quick:
         args.n_sub, args.n_expert, args.seeds, args.episodes, args.steps = 6, 2, 1, 3, 200
     import shlex
+
+    if args.summarise_only:   # rebuild results.{md,json,png} from runs.jsonl
+        out = Path(args.out)
+        old = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
+        runs = [r for r in load_runs(out / "runs.jsonl") if r["task"] in args.tasks and r["variant"] in args.variants]
+        meta = {k: v for k, v in old.items() if k not in ("value_source", "table", "runs")}
+        summarise(runs, args.tasks, args.variants, runs[0]["value_source"], out, meta)
+        print((out / "results.md").read_text())
+        return 0
 
     import torch
     torch.set_num_threads(1)
