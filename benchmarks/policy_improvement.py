@@ -138,7 +138,7 @@ def summarise(runs: list[dict], tasks, variants, value_label: str, out: Path, me
     res = {"value_source": value_label, "table": table, "runs": runs, **meta}
     (out / "results.json").write_text(json.dumps(res, indent=1))
     names = {"vanilla": "Vanilla BC", "binary": "Filtered BC (binary, Δ≥0)", "top": "Filtered BC (top 70%)",
-             "awr": "AWR (τ=10, δ=2)"}
+             "awr": "AWR (τ=10, δ=2)", "expert": "Expert-only BC (reference)"}
     lines = [f"Value source: **{value_label}**", "",
              "| task | variant | success (mean) | 95% CI (t, over seeds) | seeds | per seed | Δ vs vanilla (paired, 95% CI) | steps to success | failures: reach/lift/carry |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -163,7 +163,7 @@ def plot(table, tasks, variants, value_label, path, names):
 
     fig, ax = plt.subplots(figsize=(2.2 + 2.2 * len(tasks), 3.4))
     width = 0.8 / len(variants)
-    colors = ["#9e9e9e", "#64b5f6", "#1e88e5", "#e53935"]
+    colors = {"vanilla": "#9e9e9e", "binary": "#64b5f6", "top": "#1e88e5", "awr": "#e53935", "expert": "#43a047"}
     for j, v in enumerate(variants):
         xs, ms, err = [], [], [[], []]
         for i, task in enumerate(tasks):
@@ -174,7 +174,7 @@ def plot(table, tasks, variants, value_label, path, names):
             ms.append(100 * r["mean"])
             err[0].append(100 * (r["mean"] - max(0, r["ci_lo"])))
             err[1].append(100 * (min(1, r["ci_hi"]) - r["mean"]))
-        ax.bar(xs, ms, width, yerr=err, capsize=3, label=names[v], color=colors[j % len(colors)])
+        ax.bar(xs, ms, width, yerr=err, capsize=3, label=names[v], color=colors[v])
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 118)
@@ -190,7 +190,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="out/policy_improvement")
     p.add_argument("--tasks", nargs="+", default=["Lift", "PickPlaceCan"], choices=list(sim.TASKS))
-    p.add_argument("--variants", nargs="+", default=list(curation.VARIANTS), choices=list(curation.VARIANTS))
+    p.add_argument("--variants", nargs="+", default=list(curation.VARIANTS), choices=list(curation.VARIANTS) + ["expert"],
+                   help="'expert' = BC on the expert set (a reference for what removing every suboptimal "
+                        "segment could give; not a curation method)")
     p.add_argument("--value", choices=["wvm", "oracle"], default="wvm",
                    help="value source; 'oracle' = annotation ground truth, a development stand-in")
     p.add_argument("--n-sub", type=int, default=20, help="suboptimal demos per task (half hesitation, half retry)")
@@ -257,6 +259,9 @@ def main(argv=None) -> int:
             else:
                 quality = out / "wvm" / task / "sub" / "quality"
         for v in args.variants:
+            if v == "expert":
+                dirs[v] = exp
+                continue
             dest = out / "curated" / f"{task}_{v}"
             s = curation.curate_variant(sub, dest, values, v, quality=quality)
             dirs[v] = Path(s["path"])

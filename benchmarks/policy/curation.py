@@ -159,7 +159,8 @@ def standin_filter(src: str | Path, out: str | Path, values: np.ndarray, variant
     info = json.loads((src / "meta/info.json").read_text())
     fr = read_frames(src)
     eps = {e["episode_index"]: e for e in read_episodes_meta(src)}
-    deltas = frame_deltas(src, values, h)
+    # Δ rounded to float32 as chunks.parquet stores it, so ties at κ break as in curate filter
+    deltas = frame_deltas(src, values, h).astype(np.float32).astype(np.float64)
     w, params = variant_weights(variant, deltas, top, tau, clip)
     vkeys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
     user = {k: {"dtype": f["dtype"], "shape": f["shape"], "names": f.get("names")}

@@ -60,7 +60,7 @@ def test_oracle_values_are_annotation_curves(sub):
 def test_standin_filter_layout_and_weights(sub, tmp_path, variant):
     root, anns = sub
     v = curation.oracle_values(root)
-    d = curation.frame_deltas(root, v)
+    d = curation.frame_deltas(root, v).astype(np.float32).astype(np.float64)  # as chunks.parquet stores Δ
     out = tmp_path / variant
     s = curation.curate_variant(root, out, v, variant, quality=None)
     fr = curation.read_frames(out)
@@ -132,3 +132,28 @@ def test_mean_ci():
     assert m == pytest.approx(0.6)
     assert lo < m < hi and hi - m == pytest.approx(4.303 * 0.1 / np.sqrt(3))
     assert evaluate.mean_ci([0.3]) == (0.3, 0.3, 0.3)
+
+
+@pytest.mark.parametrize("variant", ["binary", "top", "awr"])
+def test_real_curate_filter_matches_standin(sub, tmp_path, variant):
+    """The quality tables written for the oracle stand-in go through the real filter stage
+    (in-process, with a catalog as `curate ingest` writes it) and give exactly the stand-in's
+    rows, runs and weights -- so the trainer sees the same data on either path."""
+    filt = pytest.importorskip("curate.stages.filter")
+    from tests.filter.helpers import lerobot_episodes, write_catalog
+
+    root, _ = sub
+    rows, _q = lerobot_episodes("sub", str(root))
+    write_catalog(tmp_path, {"sub": {"format": "lerobot", "path": str(root)}}, rows)
+    v = curation.oracle_values(root)
+    q = curation.write_quality(root, v, tmp_path, "oracle progress, not WVM")
+    cfg = filt.FilterConfig(rule=variant, top=curation.TOP, tau=curation.TAU, clip=curation.CLIP)
+    filt.run_filter(q, tmp_path / "real", cfg)
+    real = tmp_path / "real" / "sub"
+    curation.standin_filter(root, tmp_path / "standin", v, variant)
+    a, b = curation.read_frames(real), curation.read_frames(tmp_path / "standin")
+    for k in ("observation.state", "action", "index", "frame_index", "episode_index"):
+        np.testing.assert_array_equal(a[k], b[k])
+    wa = bc.load_chunks(real, H=10).weights
+    wb = bc.load_chunks(tmp_path / "standin", H=10).weights
+    np.testing.assert_allclose(wa, wb, rtol=1e-6)
