@@ -48,7 +48,7 @@ def _quiet_robosuite() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
-def make_env(task: str, horizon: int = 400):
+def make_env(task: str, horizon: int = 400, model_seed: int = 0):
     """A robosuite env for ``task`` (Lift | PickPlaceCan) with the default Panda OSC_POSE controller."""
     _quiet_robosuite()
     import robosuite.macros as macros
@@ -59,11 +59,14 @@ def make_env(task: str, horizon: int = 400):
 
     env_name = TASKS[task][0]
     cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
+    # robosuite draws model properties at construction from ``env.rng`` (Lift's cube size is
+    # uniform in [0.020, 0.022] m; an unseeded env draws a new size in every process): seed it
+    # so every env gets the same model; reset_seeded() then reseeds the rng per episode.
     env = suite.make(
         env_name, robots="Panda", controller_configs=cfg,
         has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
         control_freq=CONTROL_FREQ, horizon=horizon, hard_reset=False, ignore_done=True,
-        reward_shaping=False,
+        reward_shaping=False, seed=model_seed,
     )
     return env
 

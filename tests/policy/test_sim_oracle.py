@@ -56,3 +56,12 @@ def test_recorder_writes_dataset_and_annotations(env, tmp_path):
     assert len(fr["index"]) == sum(a["T"] for a in anns) == s["frames"]
     v = curation.oracle_values(tmp_path / "sub")
     assert v.min() == 0 and v.max() == 1
+
+
+def test_env_model_is_seeded(env):
+    """robosuite draws the cube size from env.rng at construction: same model every time."""
+    other = sim.make_env("Lift")
+    try:
+        np.testing.assert_array_equal(env.sim.model.geom_size, other.sim.model.geom_size)
+    finally:
+        other.close()
