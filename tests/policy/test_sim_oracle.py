@@ -8,9 +8,9 @@ import os
 import numpy as np
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # before mujoco is first imported
 pytest.importorskip("robosuite")
 pytest.importorskip("mujoco")
-os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from benchmarks.policy import curation, recorder, sim  # noqa: E402
 
