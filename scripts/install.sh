@@ -12,11 +12,11 @@ want_test=0
 pip_q() { "$@" -q --disable-pip-version-check 2>&1 | grep -v "is ignored: it is neither" || true; }
 
 if [ ! -x .venv/bin/python ]; then "$PY" -m venv .venv; fi
-pip_q .venv/bin/pip install "torch==2.13.0"
+pip_q .venv/bin/python -m pip install "torch==2.13.0"
 if [ $want_test = 1 ]; then
-  pip_q .venv/bin/pip install -e ".[test]"
+  pip_q .venv/bin/python -m pip install -e ".[test]"
 else
-  pip_q .venv/bin/pip install -e .
+  pip_q .venv/bin/python -m pip install -e .
 fi
 .venv/bin/python -c "import curate, torch; print('curate', curate.__version__, 'torch', torch.__version__)"
 
@@ -32,9 +32,9 @@ if [ $want_test = 1 ]; then
   # installed --no-deps with its real dependencies, and is used only to read our outputs.
   if [ ! -x .venv-lerobot/bin/python ] || ! .venv-lerobot/bin/python -c "import lerobot" 2>/dev/null; then
     "$PY" -m venv .venv-lerobot
-    pip_q .venv-lerobot/bin/pip install "torch==2.14.1" "torchvision==0.29.1"
-    pip_q .venv-lerobot/bin/pip install --no-deps "lerobot==0.4.4"
-    pip_q .venv-lerobot/bin/pip install "datasets<5" "huggingface-hub<0.36" "av<16" accelerate einops \
+    pip_q .venv-lerobot/bin/python -m pip install "torch==2.14.1" "torchvision==0.29.1"
+    pip_q .venv-lerobot/bin/python -m pip install --no-deps "lerobot==0.4.4"
+    pip_q .venv-lerobot/bin/python -m pip install "datasets<5" "huggingface-hub<0.36" "av<16" accelerate einops \
       "draccus==0.10.0" "deepdiff<9" jsonlines termcolor "imageio[ffmpeg]" torchcodec pyarrow pandas \
       numpy packaging pyyaml gymnasium opencv-python-headless
   fi
