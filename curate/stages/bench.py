@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 
 from ..value import baselines as B
 from ..value.labels import gt_curve
+from .. import atomic
 from ..value.metrics import METRIC_LABEL, METRICS, MissingDataError, score_trajectory, summarize
 
 IOU_MATCH = 0.3
@@ -352,13 +353,14 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps({k: v for k, v in report.items() if k != "table_md"}, indent=2))
-        (out / "metrics.md").write_text("# Suboptimal-Value-Bench\n\n" + text)
+        atomic.write_bytes(out / "metrics.json",
+                           json.dumps({k: v for k, v in report.items() if k != "table_md"}, indent=2).encode())
+        atomic.write_bytes(out / "metrics.md", ("# Suboptimal-Value-Bench\n\n" + text).encode())
         pt = pa.Table.from_pylist(per_rows, schema=pa.schema([
             ("method", pa.string()), ("dataset", pa.string()), ("group", pa.string()), ("episode_index", pa.int64()),
             ("type", pa.string()),
             ("m", pa.int64()), ("n", pa.int64()), ("T", pa.int64()), ("metric", pa.string()), ("value", pa.float64()),
             ("frames_used", pa.int64()), ("frames_annotated", pa.int64())]))
-        pq.write_table(pt, out / "per_trajectory.parquet")
+        atomic.write_parquet(out / "per_trajectory.parquet", pt)
         report["plots"] = _plots(out, scored, curves, methods, plots_per_type) if plots else []
     return report
