@@ -18,7 +18,7 @@ Pipeline per task (Lift, PickPlaceCan; Panda, OSC pose):
 
 Run with the simulator environment (robosuite==1.5.2, mujoco==3.3.7, torch) and
 PYTHONPATH at the repo root:
-  MUJOCO_GL=osmesa PYTHONPATH=. nice -n 19 /work/venv-sim/bin/python benchmarks/policy_improvement.py --quick
+  MUJOCO_GL=osmesa PYTHONPATH=. nice -n 19 .venv-sim/bin/python benchmarks/policy_improvement.py --quick
 See docs/policy_improvement.md.
 """
 from __future__ import annotations
@@ -206,7 +206,7 @@ def main(argv=None) -> int:
                    help="curate: curate ingest + curate filter (real CLI); standin: benchmarks/policy/curation.py writes the same layout")
     p.add_argument("--curate-cli", default=os.environ.get("CURATE_CLI", "curate"),
                    help="how to call the curate CLI (an environment with curate's dependencies), "
-                        "e.g. '/work/venv/bin/python -m curate.cli'")
+                        "e.g. '.venv/bin/python -m curate.cli'")
     p.add_argument("--wvm-train-recipe", default=None, help="--value wvm: recipe whose sources are the expert set")
     p.add_argument("--wvm-score-recipe", default=None, help="--value wvm: recipe whose sources are the suboptimal set")
     p.add_argument("--wvm-checkpoint", default=None, help="--value wvm: skip training, score with this checkpoint")

@@ -59,7 +59,7 @@ def lerobot_probe(jobs: list[dict], timeout: int = 300) -> dict:
     py = lerobot_python()
     if py is None:
         pytest.skip("no lerobot reader environment ($CURATE_LEROBOT_PYTHON, <repo>/.venv-lerobot, "
-                    "/work/venv-lerobot): cannot check the output with LeRobotDataset")
+                    ".venv-lerobot): cannot check the output with LeRobotDataset")
     with tempfile.TemporaryDirectory() as td:
         spec = Path(td) / "spec.json"
         spec.write_text(json.dumps(jobs))
