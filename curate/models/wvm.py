@@ -365,24 +365,37 @@ class WVM(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def predict_values(self, cur, text, text_lens, prefix, steps: int = 1, samples: int = 1,
-                       generator=None, clamp: bool = False, cache: VideoCache | None = None):
-        """-> [B, samples, H] value chunk predictions for the current latent ``cur``."""
-        B, H, dev = cur.shape[0], self.cfg.h, cur.device
-        cache = (cache or self.build_cache(cur, text, text_lens)).repeat(samples)
+                       generator=None, clamp: bool = False, cache: VideoCache | None = None,
+                       noise: torch.Tensor | None = None):
+        """-> [B, samples, H] value chunk predictions for the current latent ``cur``.
+
+        ``cache`` (from :meth:`build_cache`) replaces ``cur``/``text``; ``noise`` [B, S, H]
+        replaces drawing ``samples`` noise chunks from ``generator`` (flow head: Euler from it).
+        The HL-Gauss head decodes the expectation once per window (noise and steps unused).
+        """
+        B, H = prefix.shape[0], self.cfg.h
+        cache = cache or self.build_cache(cur, text, text_lens)
+        dev = cache.k[0].device
+        if noise is not None:
+            samples = noise.shape[1]
+        if self.cfg.head != "flow":
+            zeros = torch.zeros(B, 1, device=dev)
+            t_value = torch.cat([zeros, torch.full((B, H), 1000.0, device=dev)], 1)
+            value_in = torch.cat([prefix.float().to(dev)[:, None], torch.zeros(B, H, device=dev)], 1)
+            y = hlgauss_decode(self.value_forward(cache, value_in, t_value)[:, 1:]).float()
+            y = y[:, None].expand(B, samples, H)
+            return y.clamp(0, 1) if clamp else y
+        cache = cache.repeat(samples)
         pre = prefix.float().to(dev).repeat_interleave(samples)[:, None]
         zeros = torch.zeros(B * samples, 1, device=dev)
-        if self.cfg.head == "flow":
-            y = torch.randn(B * samples, H, device=dev, generator=generator)
-            dt = 1.0 / steps
-            for s in range(steps):
-                sigma = 1.0 - s * dt
-                t_value = torch.cat([zeros, torch.full((B * samples, H), sigma * 1000.0, device=dev)], 1)
-                vel = self.value_forward(cache, torch.cat([pre, y], 1), t_value)[:, 1:, 0]
-                y = y + dt * vel
-        else:
-            t_value = torch.cat([zeros, torch.full((B * samples, H), 1000.0, device=dev)], 1)
-            logits = self.value_forward(cache, torch.cat([pre, torch.zeros(B * samples, H, device=dev)], 1), t_value)
-            y = hlgauss_decode(logits[:, 1:])
+        y = (torch.randn(B * samples, H, device=dev, generator=generator) if noise is None
+             else noise.to(dev).float().reshape(B * samples, H))
+        dt = 1.0 / steps
+        for s in range(steps):
+            sigma = 1.0 - s * dt
+            t_value = torch.cat([zeros, torch.full((B * samples, H), sigma * 1000.0, device=dev)], 1)
+            vel = self.value_forward(cache, torch.cat([pre, y], 1), t_value)[:, 1:, 0]
+            y = y + dt * vel
         y = y.view(B, samples, H)
         return y.clamp(0, 1) if clamp else y
 

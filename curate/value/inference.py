@@ -159,44 +159,14 @@ def _cat_caches(caches: list):
                       cat([c.ctx_k for c in caches]), cat([c.ctx_v for c in caches]))
 
 
-@torch.no_grad()
 def predict_chunks(model, cache, prefix: torch.Tensor, noise: torch.Tensor, steps: int = 1,
                    clamp: bool = False) -> torch.Tensor:
     """Value chunks of B windows from their video cache. prefix [B], noise [B, S, h] → [B, S, h].
 
-    Flow head: explicit Euler from the given noise over ``steps`` steps (``WVM.predict_values``
-    with the noise supplied by the caller instead of a batch-wide generator). HL-Gauss head:
-    expectation decoding (noise and steps unused; every sample is the same).
+    ``WVM.predict_values`` with the noise supplied by the caller (seeded per window, so the
+    values do not depend on which windows share a batch) instead of a batch-wide generator.
     """
-    B, S, h = noise.shape
-    dev = cache.k[0].device
-    if model.cfg.head != "flow":
-        y = _hl_predict(model, cache, prefix, h)[:, None].expand(B, S, h)
-        return y.clamp(0, 1) if clamp else y
-    c = cache.repeat(S)
-    pre = prefix.float().to(dev).repeat_interleave(S)[:, None]
-    zeros = torch.zeros(B * S, 1, device=dev)
-    y = noise.to(dev).float().reshape(B * S, h)
-    dt = 1.0 / steps
-    for s in range(steps):
-        sigma = 1.0 - s * dt
-        t_value = torch.cat([zeros, torch.full((B * S, h), sigma * 1000.0, device=dev)], 1)
-        vel = model.value_forward(c, torch.cat([pre, y], 1), t_value)[:, 1:, 0]
-        y = y + dt * vel
-    y = y.view(B, S, h)
-    return y.clamp(0, 1) if clamp else y
-
-
-def _hl_predict(model, cache, prefix, h):
-    from ..models.heads import hlgauss_decode
-
-    dev = cache.k[0].device
-    B = prefix.shape[0]
-    zeros = torch.zeros(B, 1, device=dev)
-    t_value = torch.cat([zeros, torch.full((B, h), 1000.0, device=dev)], 1)
-    logits = model.value_forward(cache, torch.cat([prefix.float().to(dev)[:, None], torch.zeros(B, h, device=dev)], 1),
-                                 t_value)
-    return hlgauss_decode(logits[:, 1:]).float()
+    return model.predict_values(None, None, None, prefix, steps=steps, cache=cache, noise=noise, clamp=clamp)
 
 
 def _text_batch(model, text: torch.Tensor, n: int, device):
