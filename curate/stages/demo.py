@@ -22,7 +22,6 @@ DEMO_RECIPE = Path(__file__).resolve().parent.parent / "assets" / "demo.yaml"
 def demo_recipe(out: Path, overrides: list[str] | None = None) -> dict:
     """The shipped demo recipe with its output (and data paths) under ``out``."""
     raw = rcp.read_raw(DEMO_RECIPE)
-    raw = copy.deepcopy(raw)
     raw["output"] = str(out)
     for s in raw["sources"]:
         s["path"] = str(out / "data" / s["name"])
@@ -55,7 +54,7 @@ def run_demo(out: str | Path, *, opts, echo: Callable[[str], None] = print, over
 
     out = Path(out)
     r = demo_recipe(out, overrides)
-    d = r["demo"] if "demo" in r else {}
+    d = r["demo"]
     data = {s["name"]: Path(s["path"]) for s in r["sources"]}
     train_ds, eval_ds = d.get("train_dataset", "expert"), d.get("eval_dataset", "evalset")
     res = r["resolution"]
@@ -81,7 +80,7 @@ def run_demo(out: str | Path, *, opts, echo: Callable[[str], None] = print, over
     reports["ingest"] = _timed(timings, "ingest", lambda: stage(IngestStage(ingest_out_dir(r), r)), echo)
     reports["encode"] = _timed(timings, "encode", lambda: stage(EncodeStage(encode_out_dir(r), r, ingest_out_dir(r))),
                                echo)
-    _timed(timings, "train", lambda: run_train(r, overwrite=False, quiet=opts.quiet), echo)
+    _timed(timings, "train", lambda: run_train(r, overwrite=opts.overwrite, quiet=opts.quiet), echo)
     ck = train_out_dir(r) / "final"
     r_score = copy.deepcopy(r)
     r_score["score"] = dict(r_score.get("score") or {}, checkpoint=str(ck), datasets=[eval_ds])
