@@ -8,7 +8,7 @@ resolution: [64, 64]
 demo:
   train_dataset: expert
   eval_dataset: evalset
-  train_data: {episodes: 48, seed: 0, fps: 10, types: [expert]}
+  train_data: {episodes: 300, seed: 0, fps: 10, types: [expert]}   # scene variety matters more than windows per scene
   eval_data: {episodes: 24, seed: 1, fps: 10, types: [expert, hesitation, retry]}
 sources:
   - name: expert
@@ -28,7 +28,7 @@ sources:
     holdout: {rule: all}          # the whole set is held out (pool = eval): never trained on
 ingest: {episodes_per_shard: 16}
 encode:
-  window_stride: 1
+  window_stride: 4
   rewind_ratio: 0.5
   plateau_ratio: 0.1
   vae_mode: window
@@ -37,13 +37,13 @@ model:
   preset: wvm-tiny
   vae: vae-small
   text: text-tiny
-  lam: 1.0
+  lam: 0.0          # video co-training off on CPU: ~4x cheaper steps (the paper uses 1.0)
   prefix_p: 0.5
 train:
-  steps: 2000
+  steps: 4000
   batch_size: 32
-  lr: 1.0e-3
-  warmup_steps: 100
+  lr: 2.0e-3
+  warmup_steps: 200
   checkpoint_every: 500
   threads: 1
   val_every: 0

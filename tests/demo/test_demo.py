@@ -14,7 +14,8 @@ from curate.cli import main
 def test_demo_quick(tmp_path, ray_local):
     out = tmp_path / "demo"
     r = CliRunner().invoke(main, ["demo", "--out", str(out), "--quick", "--set", "train.steps=30",
-                                  "--set", "train.checkpoint_every=30", "--set", "encode.window_stride=3"])
+                                  "--set", "train.checkpoint_every=30", "--set", "encode.window_stride=3",
+                                  "--set", "demo.train_data.episodes=48"])
     assert r.exit_code == 0, r.output
     for name in ("Hesitation-RMSE", "Retry-VOC", "Expert-VOC", "WVM", "linear", "kept", "report"):
         assert name in r.output
