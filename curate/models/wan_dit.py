@@ -228,6 +228,14 @@ def _time(freq_dim: int, dim: int):
     return te, tp
 
 
+def xavier_linears(module: nn.Module) -> None:
+    """Xavier-uniform weights and zero biases for every nn.Linear below ``module`` (Wan's init)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
 class WanDiT(nn.Module):
     """The Wan2.2 DiT. ``forward`` is the plain text/image-to-video model (per-token timesteps);
     ``embed_*``/``blocks`` are used by the WVM to run the stream token-group by token-group."""
@@ -245,10 +253,7 @@ class WanDiT(nn.Module):
 
     def init_weights(self):
         """Wan's init: xavier-uniform linears, zero biases, N(0, .02) text/time MLPs, zero head."""
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        xavier_linears(self)
         nn.init.xavier_uniform_(self.patch_embedding.weight.flatten(1))
         nn.init.zeros_(self.patch_embedding.bias)
         for m in list(self.text_embedding.modules()) + list(self.time_embedding.modules()):

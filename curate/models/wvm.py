@@ -53,7 +53,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from .wan_dit import DiTConfig, WanDiT, WanBlock, Head, _time, pad_text, sinusoidal_embedding, unheads
+from .wan_dit import (DiTConfig, Head, WanBlock, WanDiT, _time, pad_text, sinusoidal_embedding, unheads,
+                      xavier_linears)
 from .heads import hlgauss_loss, hlgauss_decode, sample_tau
 
 
@@ -124,10 +125,7 @@ class ValueDiT(nn.Module):
         self.init_weights()
 
     def init_weights(self):
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        xavier_linears(self)
         for m in list(self.text_embedding.modules()) + list(self.time_embedding.modules()):
             if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, std=0.02)

@@ -30,7 +30,6 @@ nothing lost and nothing duplicated. The model is loaded once per Ray actor
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -40,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__, atomic
+from ..textstore import file_sha256  # one file hash for checkpoints, catalogs, encoders
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
 
 log = logging.getLogger(__name__)
@@ -85,17 +85,6 @@ def score_config(recipe: dict) -> dict:
 
 def quality_out_dir(recipe: dict) -> Path:
     return Path(recipe["output"]) / "quality"
-
-
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------- pure helpers
