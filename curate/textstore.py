@@ -20,11 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import torch
 
 from . import atomic
+
+COPY_WEIGHTS_MAX = 256 * 2 ** 20  # VAE weights up to this size are copied into the encode folder
 
 
 def file_sha256(path: str | Path, limit: int | None = None) -> str:
@@ -99,7 +102,13 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
     info = {"preset": name, "vae_config": cfg.to_dict(), "vae_mode": vae_mode, "seed": int(seed)}
     if model.get("vae_path"):
         src = Path(model["vae_path"])
-        info.update(weights_path=str(src.resolve()), weights_sha256=file_sha256(src), weights="external")
+        info.update(weights_path=str(src.resolve()), weights_sha256=file_sha256(src))
+        if src.stat().st_size <= COPY_WEIGHTS_MAX:  # small: copied, so the folder is self-contained
+            with atomic.atomic_path(d / ("model" + src.suffix)) as tmp:
+                shutil.copyfile(src, tmp)
+            info["weights"] = "model" + src.suffix
+        else:  # the official 5B-run VAE (~2.8 GB) is referenced where the user keeps it
+            info["weights"] = "external"
     else:
         with torch.random.fork_rng():
             torch.manual_seed(int(seed))

@@ -174,13 +174,24 @@ class ScoreStage(Stage):
         ck_meta = json.loads((self.checkpoint / "config.json").read_text())
         self.model_config = ck_meta["wvm_config"]
         self.ck_metadata = ck_meta.get("metadata") or {}
-        self.vae_spec = self.cfg["vae"] or self.ck_metadata.get("vae") or "vae-small"
-        self.text_spec = self.cfg["text_encoder"] or self.ck_metadata.get("text_encoder") or "text-tiny"
+        self.vae_spec = self.cfg["vae"] or self._bundled(self.ck_metadata.get("vae"), "vae") or "vae-small"
+        self.text_spec = (self.cfg["text_encoder"] or self._bundled(self.ck_metadata.get("text_encoder"), "text_encoder")
+                          or "text-tiny")
         # how the encode stage encoded windows (encoding.MODES); scoring must do the same
         self.vae_mode = self.cfg.get("vae_mode") or self.ck_metadata.get("vae_mode") or "window"
         self.checkpoint_hash = file_sha256(self.checkpoint / "model.safetensors")
         self.catalog_hash = file_sha256(self.ingest_dir / "episodes.parquet")
         self._plan_units: list[str] = []
+
+    def _bundled(self, spec, name: str):
+        """The checkpoint's encoder spec, pointed at the copy ``curate train`` bundles beside the
+        checkpoint (``<train>/encoders/<name>``) rather than at the absolute directory it
+        recorded: a checkpoint that was moved or shipped (the demo's) scores with the encoders
+        that made its data."""
+        if not isinstance(spec, dict):
+            return spec
+        here = self.checkpoint.parent / "encoders" / name
+        return {**spec, "dir": str(here)} if (here / "config.json").is_file() else spec
 
     def config(self) -> dict:
         skip = {"checkpoint", "ingest", "gpus_per_actor", "cpus_per_actor", "max_actors", "device"}
