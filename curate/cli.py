@@ -422,13 +422,16 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
 @click.option("--out", type=click.Path(file_okay=False), default="out/demo", show_default=True,
               help="Everything the demo writes goes here.")
 @click.option("--quick", is_flag=True, help="A third of the episodes (a smoke run; metrics are noisier).")
+@click.option("--train/--shipped", "train", default=None,
+              help="Train the WVM in the run on the expert set, or score with the checkpoint shipped in "
+                   "curate/assets/demo_model (default: recipe demo.model, 'shipped').")
 @set_option
-def demo_cmd(g: Globals, out, quick, overrides):
-    """The whole path on the embedded data: synth -> ingest -> train -> score -> bench -> filter -> report."""
+def demo_cmd(g: Globals, out, quick, train, overrides):
+    """The whole path on the embedded data: synth -> ingest [-> encode -> train] -> score -> bench -> filter -> report."""
     from .stages.demo import format_summary, run_demo
 
     start_ray(g)
-    summary = run_demo(Path(out), opts=run_options(g), overrides=list(overrides), quick=quick,
+    summary = run_demo(Path(out), opts=run_options(g), overrides=list(overrides), quick=quick, train=train,
                        echo=(lambda s: None) if g.verbosity < 0 else (lambda s: click.echo(s, err=True)))
     click.echo(format_summary(summary))
 

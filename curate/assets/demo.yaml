@@ -1,15 +1,19 @@
 # `curate demo`: the whole path on the embedded synthetic data (curate.synth), on a CPU.
-# A tiny WVM is trained on expert episodes only (rewinding supplies the plateaus and the
-# descents) and scored on a held-out mix of expert, hesitation and retry episodes.
+# A tiny WVM trained on expert episodes only (rewinding supplies the plateaus and the
+# descents) scores a held-out mix of expert, hesitation and retry episodes.
+# model: shipped — the checkpoint in demo_model/ (made by `curate train` with
+#   recipes/demo_model.yaml on 1200 expert episodes; commands in demo_model/COMMANDS.md);
+# model: train (`curate demo --train`) — trained in the run on train_data with train: below.
 # `curate demo --out DIR` puts every path below under DIR (data in DIR/data/<source name>).
 output: out/demo
 seed: 0
 resolution: [64, 64]
 demo:
+  model: shipped
   train_dataset: expert
   eval_dataset: evalset
   train_data: {episodes: 300, seed: 0, fps: 10, types: [expert]}   # scene variety matters more than windows per scene
-  eval_data: {episodes: 24, seed: 1, fps: 10, types: [expert, hesitation, retry]}
+  eval_data: {episodes: 48, seed: 1, fps: 10, types: [expert, hesitation, retry]}
 sources:
   - name: expert
     format: lerobot
@@ -36,9 +40,12 @@ encode:
 model:
   preset: wvm-tiny
   vae: vae-small
+  vae_path: demo_model/vae-small-synth.safetensors   # relative to curate/assets; python -m curate.synth.vae_pretrain
   text: text-tiny
   lam: 0.0          # video co-training off on CPU: ~4x cheaper steps (the paper uses 1.0)
   prefix_p: 0.5
+score:
+  samples: 4        # noise draws per window, averaged (and value_std); one Euler step each, as in the paper
 train:
   steps: 4000
   batch_size: 32

@@ -1,9 +1,11 @@
-"""curate demo end to end (a quick, small run: the real stages, fewer episodes and steps)."""
+"""curate demo end to end: the shipped model on the full evaluation set, and a quick run that
+trains in the run (the real stages, fewer episodes and steps)."""
 from __future__ import annotations
 
 import json
 
 import polars as pl
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
@@ -13,7 +15,7 @@ from curate.cli import main
 @pytest.mark.slow
 def test_demo_quick(tmp_path, ray_local):
     out = tmp_path / "demo"
-    r = CliRunner().invoke(main, ["demo", "--out", str(out), "--quick", "--set", "train.steps=30",
+    r = CliRunner().invoke(main, ["demo", "--out", str(out), "--quick", "--train", "--set", "train.steps=30",
                                   "--set", "train.checkpoint_every=30", "--set", "encode.window_stride=3",
                                   "--set", "demo.train_data.episodes=48"])
     assert r.exit_code == 0, r.output
@@ -33,3 +35,26 @@ def test_demo_quick(tmp_path, ray_local):
     assert (out / "filtered" / "evalset" / "meta" / "info.json").exists()
     html = (out / "report.html").read_text()
     assert "Suboptimal-Value-Bench" in html and html.count("data:image/png;base64,") >= 4
+
+
+@pytest.mark.slow
+def test_demo_shipped_model(tmp_path, ray_local):
+    """The README's first command: the shipped checkpoint scores the held-out set. Measured
+    (README): Hesitation-RMSE 0.113 vs linear 0.095, Retry-VOC +0.40 vs -1.00, Expert-VOC
+    0.90; the bounds below guard those figures (CPU kernels may differ in the last bits)."""
+    out = tmp_path / "demo"
+    r = CliRunner().invoke(main, ["demo", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "model: shipped" in r.output
+    s = json.loads((out / "demo_summary.json").read_text())
+    assert set(s["timings"]) == {"synth", "ingest", "score", "bench", "filter", "report"}
+    assert not (out / "data" / "expert").exists() and not (out / "train").exists()
+    m = s["metrics"]
+    assert m["retry_voc"]["model"] > m["retry_voc"]["linear"] + 1.0
+    assert m["expert_voc"]["model"] > 0.85 and m["hesitation_rmse"]["model"] < 0.13
+    ann = pl.read_parquet(out / "data" / "evalset" / "annotations.parquet")
+    assert ann.height == 48 and ann["type"].value_counts()["count"].to_list() == [16, 16, 16]
+    vals = pl.read_parquet(out / "quality" / "values.parquet")
+    prov = json.loads(pq.read_schema(out / "quality" / "values.parquet").metadata[b"curate.provenance"])
+    assert "demo_model" in json.dumps(prov)  # scored with the shipped checkpoint and its bundled encoders
+    assert vals["value"].is_finite().all()

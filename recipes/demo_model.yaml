@@ -1,0 +1,38 @@
+# The WVM that `curate demo` ships (curate/assets/demo_model/): trained by `curate train` on
+# 1200 expert episodes of the embedded generator (seed 0), scored by the demo on a held-out
+# mix (seed 1). The exact commands, run from the repository root, are in
+# curate/assets/demo_model/COMMANDS.md; the demo's own in-run training (`curate demo --train`)
+# uses the same model and VAE on fewer episodes and steps (curate/assets/demo.yaml).
+output: out/demo_model
+seed: 0
+resolution: [64, 64]
+sources:
+  - name: expert
+    format: lerobot
+    path: out/demo_model/data/expert
+    fps: 10
+    embodiment: synth_arm
+    action_chunk: 10
+    progress_labels: progress.parquet
+ingest: {episodes_per_shard: 16}
+encode:
+  window_stride: 4
+  rewind_ratio: 0.5
+  plateau_ratio: 0.1
+  vae_mode: window
+  shard_max_samples: 500
+model:
+  preset: wvm-tiny
+  vae: vae-small
+  vae_path: curate/assets/demo_model/vae-small-synth.safetensors   # python -m curate.synth.vae_pretrain
+  text: text-tiny
+  lam: 0.0          # video co-training off on CPU: ~4x cheaper steps (the paper uses 1.0)
+  prefix_p: 0.5
+train:
+  steps: 16000
+  batch_size: 32
+  lr: 2.0e-3
+  warmup_steps: 200
+  checkpoint_every: 2000
+  threads: 1
+  val_every: 0
