@@ -78,7 +78,7 @@ def run_demo(out: str | Path, *, opts, echo: Callable[[str], None] = print, over
         if not (shipped / "model.safetensors").is_file():
             raise FileNotFoundError(f"no WVM checkpoint at {shipped}; run `curate demo --train`")
         r["sources"] = [s for s in r["sources"] if s["name"] != train_ds]
-        data.pop(train_ds)
+        data.pop(train_ds, None)
     res = r["resolution"]
     timings: dict[str, float] = {}
     reports = {}
