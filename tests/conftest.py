@@ -8,6 +8,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLES = REPO.parent / "shared" / "samples"
+# tests that read the lerobot-written samples beside the checkout (../shared/samples)
+needs_samples = pytest.mark.skipif(not SAMPLES.is_dir(), reason=f"shared samples not found at {SAMPLES}")
 
 # Ray workers are started by the raylet, which inherits this environment: make the
 # test modules (stages defined in tests) importable there too.

@@ -11,10 +11,12 @@ from curate.sources.videofolder import VideoFolderReader
 from curate.video import resample_indices
 from tests.fixtures import corrupt, read_frame_id
 from tests.sources.conftest import SAMPLES, listing
+from tests.conftest import needs_samples
 
 
 # ---------------------------------------------------------------- RoboReward
 
+@needs_samples
 def test_roboreward_sample():
     r, eps, errs = listing(os.path.join(SAMPLES, "roboreward"), fmt="roboreward", name="rr", splits=("test",))
     assert isinstance(r, RoboRewardReader) and errs == []

@@ -12,6 +12,7 @@ from curate.sources.lerobot_v30 import LeRobotV30Reader
 from curate.video import resample_indices
 from tests.fixtures import corrupt, read_frame_id
 from tests.sources.conftest import SAMPLES, listing
+from tests.conftest import needs_samples
 
 
 def _sample_ann(name):
@@ -21,6 +22,7 @@ def _sample_ann(name):
 
 # ---------------------------------------------------------------- real samples (lerobot writers)
 
+@needs_samples
 @pytest.mark.parametrize("version", ["v3.0", "v2.1"])
 def test_shared_samples(version):
     r, eps, errs = listing(os.path.join(SAMPLES, f"lerobot-{version}"), name=f"sample-{version}")
@@ -58,6 +60,7 @@ def test_shared_samples(version):
         assert rows.column("frame_index").to_pylist() == list(range(ep.n_source_frames))
 
 
+@needs_samples
 def test_samples_v30_and_v21_decode_the_same_pictures():
     _, e3, _ = listing(os.path.join(SAMPLES, "lerobot-v3.0"))
     r3 = get_reader(SourceConfig(name="a", format="lerobot", path=os.path.join(SAMPLES, "lerobot-v3.0")))
@@ -71,6 +74,7 @@ def test_samples_v30_and_v21_decode_the_same_pictures():
     assert diff < 8
 
 
+@needs_samples
 def test_meta_functions_on_samples():
     info = meta.read_info(os.path.join(SAMPLES, "lerobot-v3.0"))
     tasks, errs = meta.read_tasks(os.path.join(SAMPLES, "lerobot-v3.0"), info)

@@ -5,6 +5,7 @@ from curate.sources.errors import LengthMismatch, VideoDecodeError
 from curate.video import (decode_resampled, fit_dims, n_target_frames, probe_video, resample_indices,
                           resize_center_crop)
 from tests.fixtures import corrupt, read_frame_id, write_video
+from tests.conftest import needs_samples
 
 
 # ---------------------------------------------------------------- pure functions
@@ -151,6 +152,7 @@ def test_streaming_is_lazy(videos):
     gen.close()
 
 
+@needs_samples
 def test_sample_v30_sparse_equals_sequential():
     """The real lerobot 0.4.4 AV1 file (GOP 2, 8 episodes in one mp4)."""
     from tests.conftest import SAMPLES

@@ -10,7 +10,7 @@ from curate.lerobot._video import decode_frames
 from curate.lerobot.writer import LeRobotV3Writer, VideoRef
 from tests.lerobot_compat import lerobot_read
 
-from tests.conftest import SAMPLES
+from tests.conftest import SAMPLES, needs_samples
 
 SAMPLE = SAMPLES / "lerobot-v3.0"
 KEY = "observation.images.front"
@@ -61,6 +61,7 @@ def _psnr(a, b):
     return 99.0 if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
+@needs_samples
 def test_layout_and_schema_match_sample(ds):
     root, eps, summary = ds
     assert summary["episodes"] == 3 and summary["frames"] == 63 and summary["bytes_encoded"] > 0
@@ -98,6 +99,7 @@ def test_layout_and_schema_match_sample(ds):
     assert tt.to_pydict() == {"task_index": [0, 1], "__index_level_0__": ["pick it", "push it"]}
 
 
+@needs_samples
 def test_episodes_meta_stats_info(ds):
     root, eps, _ = ds
     et = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
