@@ -25,10 +25,11 @@ from .wvm import WVM, WVMConfig
 WAN_INDEX = "diffusion_pytorch_model.safetensors.index.json"
 
 
-def save_wvm(model: WVM, path, metadata: dict | None = None) -> Path:
+def save_wvm(model: WVM, path, metadata: dict | None = None, state_dict: dict | None = None) -> Path:
+    """``state_dict`` replaces ``model.state_dict()`` (a gathered FSDP state)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    sd = {k: v.detach().contiguous().cpu() for k, v in (state_dict or model.state_dict()).items()}
     save_file(sd, str(path / "model.safetensors"), metadata={"format": "pt", "curate": "wvm"})
     cfg = {"wvm_config": model.cfg.to_dict(), **({"metadata": metadata} if metadata else {})}
     (path / "config.json").write_text(json.dumps(cfg, indent=2))

@@ -29,8 +29,10 @@ Data parallel: ``train.workers > 1`` runs the same loop in ``ray.train.torch.Tor
 workers (gloo on CPU, NCCL on GPU); each rank reads every ``world``-th sample of the same
 global stream and gradients are all-reduced (averaged) before each optimizer step; rank 0
 logs and checkpoints into the output folder (which must be shared storage on a
-multi-node cluster). Paper size needs FSDP + activation checkpointing
-(``model.grad_checkpointing``) on top of this loop: not implemented here (see README).
+multi-node cluster). ``train.strategy: fsdp`` shards parameters, gradients and optimizer
+state instead (FSDP2, one unit per MoT layer: :mod:`curate.stages.fsdp`), the same update
+and the same checkpoint format; with activation checkpointing (``model.grad_checkpointing``)
+that is how the paper-size model trains on GPUs.
 """
 from __future__ import annotations
 
@@ -60,6 +62,7 @@ TRAIN_DEFAULTS = {
     "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
     "workers": 1, "cpus_per_worker": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
     "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
+    "strategy": "ddp",
 }
 MODEL_DEFAULTS = {
     "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "video_init": None,
@@ -106,14 +109,31 @@ class ShardStream:
     """Endless, seeded, shuffled stream of decoded samples over a list of shards.
 
     Epoch e: shards in the order ``rng(seed, e).permutation``, samples through a shuffle
-    buffer seeded by (seed, e). ``position`` = (epoch, global samples consumed in the epoch);
-    rank r of ``world`` yields the global samples with index % world == r.
+    buffer seeded by (seed, e). ``position`` = (epoch, global samples consumed in the epoch).
+    From a start position, rank r of ``world`` yields every ``world``-th sample of the global
+    stream (offsets r, r + world, …), across epoch ends: every rank gets the same number of
+    samples whatever the epoch size, so the global position after a step is well defined.
     """
 
-    def __init__(self, shards: list[Path], seed: int, buffer: int = 2048, rank: int = 0, world: int = 1):
+    def __init__(self, shards: list[Path], seed: int, buffer: int = 2048, rank: int = 0, world: int = 1,
+                 epoch_size: int | None = None):
         if not shards:
             raise StageError("no training shards (did `curate ingest` encode any window?)")
         self.shards, self.seed, self.buffer, self.rank, self.world = list(shards), int(seed), int(buffer), rank, world
+        self._epoch_size = epoch_size
+
+    @property
+    def epoch_size(self) -> int:
+        if self._epoch_size is None:  # not given (the shard index has it): count once
+            from ..framestore import iter_samples
+
+            self._epoch_size = sum(1 for sh in self.shards for _ in iter_samples(sh))
+        return self._epoch_size
+
+    def advance(self, epoch: int, pos: int, n: int) -> tuple[int, int]:
+        """The position ``n`` samples after (epoch, pos)."""
+        e, p = divmod(pos + n, self.epoch_size)
+        return epoch + e, p
 
     def _epoch(self, epoch: int) -> Iterator[dict]:
         from ..framestore import iter_samples
@@ -136,6 +156,7 @@ class ShardStream:
         """Yields (raw sample, epoch, position after it) from (epoch, pos) on, forever."""
         from ..shards import decode_sample
 
+        offset = 0  # samples of the global stream since the start position
         while True:
             k = 0
             n_epoch = 0
@@ -144,8 +165,9 @@ class ShardStream:
                 k += 1
                 if k <= pos:
                     continue
-                if (k - 1) % self.world == self.rank:
+                if offset % self.world == self.rank:
                     yield decode_sample(s), epoch, k
+                offset += 1
             if n_epoch == 0:
                 raise StageError("training shards hold no samples")
             epoch, pos = epoch + 1, 0
@@ -163,10 +185,10 @@ def collate(samples: list[dict], text_table: dict, text_len: int) -> dict:
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def _optimizer_tensors(opt) -> tuple[dict, dict]:
+def _optimizer_tensors(sd: dict) -> tuple[dict, dict]:
+    """An index-keyed optimizer state dict → (tensors for safetensors, JSON scalars)."""
     import torch
 
-    sd = opt.state_dict()
     tensors, scalars = {}, {"param_groups": sd["param_groups"], "scalars": {}}
     for idx, st in sd["state"].items():
         for name, v in st.items():
@@ -177,18 +199,19 @@ def _optimizer_tensors(opt) -> tuple[dict, dict]:
     return tensors, scalars
 
 
-def _load_optimizer(opt, tensors: dict, scalars: dict) -> None:
+def _optimizer_state(tensors: dict, scalars: dict) -> dict:
+    """Inverse of :func:`_optimizer_tensors`."""
     state: dict = {}
-    for k, v in tensors.items():
-        idx, name = k.split(".", 1)
-        state.setdefault(int(idx), {})[name] = v
-    for k, v in scalars["scalars"].items():
-        idx, name = k.split(".", 1)
-        state.setdefault(int(idx), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": scalars["param_groups"]})
+    for src in (tensors, scalars["scalars"]):
+        for k, v in src.items():
+            idx, name = k.split(".", 1)
+            state.setdefault(int(idx), {})[name] = v
+    return {"state": state, "param_groups": scalars["param_groups"]}
 
 
-def save_checkpoint(out: Path, model, opt, trainer_state: dict, keep: int, curate_meta: dict) -> Path:
+def save_checkpoint(out: Path, model, opt_sd: dict, trainer_state: dict, keep: int, curate_meta: dict,
+                    model_sd: dict | None = None) -> Path:
+    """``opt_sd``: index-keyed optimizer state; ``model_sd`` replaces ``model.state_dict()``."""
     import torch
     from safetensors.torch import save_file
 
@@ -197,8 +220,8 @@ def save_checkpoint(out: Path, model, opt, trainer_state: dict, keep: int, curat
     ck_dir = out / "checkpoints"
     final = ck_dir / f"step_{trainer_state['step']:07d}"
     with atomic.atomic_path(final) as tmp:
-        save_wvm(model, tmp, metadata=curate_meta)
-        ten, sc = _optimizer_tensors(opt)
+        save_wvm(model, tmp, metadata=curate_meta, state_dict=model_sd)
+        ten, sc = _optimizer_tensors(opt_sd)
         save_file(ten, str(tmp / "optimizer.safetensors"))
         rng = {"torch_cpu": torch.get_rng_state()}
         if torch.cuda.is_available():
@@ -355,6 +378,9 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     dist = None
     if world > 1:
         import torch.distributed as dist  # the group is set up by Ray Train
+    if t_cfg["strategy"] not in ("ddp", "fsdp"):
+        raise StageError(f"train.strategy must be ddp or fsdp, got {t_cfg['strategy']!r}")
+    sharded = dist is not None and t_cfg["strategy"] == "fsdp"
     use_gpu = torch.cuda.is_available() if t_cfg["use_gpu"] is None else bool(t_cfg["use_gpu"])
     device = torch.device("cuda", torch.cuda.current_device()) if use_gpu else torch.device("cpu")
     if not (enc_dir / "shards" / "index.json").exists():
@@ -385,10 +411,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     cfg = build_model_config(recipe, text_dim, device.type)
     torch.manual_seed(seed)
     model = build_wvm(cfg, wan_dir=m_cfg["wan_dir"], device=device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
-                            weight_decay=float(t_cfg["weight_decay"]))
-    step, epoch, pos = 0, 0, 0
+    step, epoch, pos, opt_sd = 0, 0, 0, None
     ck = load_latest(out)
     if ck is not None:
         st = json.loads((ck / "trainer.json").read_text())
@@ -399,7 +422,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         del loaded
         from safetensors.torch import load_file
 
-        _load_optimizer(opt, load_file(str(ck / "optimizer.safetensors")), st["optimizer"])
+        opt_sd = _optimizer_state(load_file(str(ck / "optimizer.safetensors")), st["optimizer"])
         rng = load_file(str(ck / "rng.safetensors"))
         torch.set_rng_state(rng["torch_cpu"])
         step, epoch, pos = int(st["step"]), int(st["epoch"]), int(st["pos"])
@@ -414,8 +437,34 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     if dist is not None:
         for p in model.parameters():  # identical start on every rank
             dist.broadcast(p.data, 0)
+    if sharded:
+        from . import fsdp
 
-    stream = ShardStream(shard_paths(enc_dir), seed, int(t_cfg["shuffle_buffer"]), rank, world)
+        fsdp.shard(model, world, device.type)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
+                            weight_decay=float(t_cfg["weight_decay"]))
+    if opt_sd is not None:
+        fsdp.load_optimizer(model, opt, opt_sd) if sharded else opt.load_state_dict(opt_sd)
+
+    def gathered():
+        """(model, state dict, optimizer state) to save or validate: the model itself unsharded;
+        with FSDP an unsharded copy on rank 0 (collective)."""
+        if not sharded:
+            return model, None, opt.state_dict()
+        msd, osd = fsdp.full_state(model, opt, rank)
+        if rank != 0:
+            return None, None, None
+        from ..models.wvm import WVM
+
+        full = WVM(cfg).to(device)
+        full.load_state_dict(msd)
+        return full, msd, osd
+
+    from ..shards import read_index
+
+    stream = ShardStream(shard_paths(enc_dir), seed, int(t_cfg["shuffle_buffer"]), rank, world,
+                         epoch_size=sum(int(s["samples"]) for s in read_index(enc_dir)) or None)
     it = stream.iterate(epoch, pos)
     B, accum, total = int(t_cfg["batch_size"]), int(t_cfg["grad_accum"]), int(t_cfg["steps"])
     text_len = cfg.video.text_len
@@ -445,20 +494,24 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
                 (outd["loss"] / accum).backward()
                 for k in sums:
                     sums[k] += float(outd[k].detach()) / accum
-            if dist is not None:
+            if dist is not None and not sharded:  # FSDP reduce-scatters (averages) itself
                 for p in params:
                     if p.grad is None:
                         p.grad = torch.zeros_like(p)
                     dist.all_reduce(p.grad)
                     p.grad /= world
+            if dist is not None:
                 t = torch.tensor([sums["loss"], sums["value_loss"], sums["video_loss"]], dtype=torch.float64)
                 dist.all_reduce(t)
                 sums = dict(zip(sums, (t / world).tolist()))
             gn = torch.nn.utils.clip_grad_norm_(params, float(t_cfg["grad_clip"]))
+            if hasattr(gn, "full_tensor"):  # FSDP: a DTensor
+                gn = gn.full_tensor()
             opt.step()
             opt.zero_grad(set_to_none=True)
             step += 1
-            pos = pos + (world - 1 - (pos - 1) % world if world > 1 else 0)  # global position after the step
+            if world > 1:  # rank 0 took the first of every `world` samples: the step ends world-1 later
+                epoch, pos = stream.advance(epoch, pos, world - 1)
             if rank == 0:
                 el = time.monotonic() - t0
                 row = {"step": step, **sums, "lr": lr, "grad_norm": float(gn),
@@ -475,28 +528,32 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
                           f"(value {sums['value_loss']:.4f}) {row['steps_per_s']:.2f} steps/s",
                           file=sys.stderr, flush=True)
                 _maybe_self_kill(step)
-            ck_every = int(t_cfg["checkpoint_every"])
-            if (ck_every and step % ck_every == 0) or step == total:
-                if rank == 0:
+            ck_every, v_every = int(t_cfg["checkpoint_every"]), int(t_cfg["val_every"] or 0)
+            do_ck = bool(ck_every and step % ck_every == 0) or step == total
+            do_val = bool(v_every and (step % v_every == 0 or step == total))
+            if do_ck or do_val:
+                m_full, msd, osd = gathered()
+                if rank == 0 and do_ck:
                     state = {"step": step, "epoch": epoch, "pos": pos, "lr": lr, "config_hash": chash,
                              "world": world, "batch_size": B, "grad_accum": accum}
-                    save_checkpoint(out, model, opt, state, int(t_cfg["keep_checkpoints"]), meta)
+                    save_checkpoint(out, m_full, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd)
+                if rank == 0 and do_val:
+                    validate(recipe, m_full, out, step)
+                del m_full, msd, osd
                 if dist is not None:
                     dist.barrier()
-            v_every = int(t_cfg["val_every"] or 0)
-            if rank == 0 and v_every and (step % v_every == 0 or step == total):
-                validate(recipe, model, out, step)
     finally:
         if bar is not None:
             bar.close()
         if flog is not None:
             flog.close()
     summary = {"steps": step, "seconds": time.monotonic() - t0}
+    m_full, msd, _ = gathered()
     if rank == 0:
         from ..models.checkpoint import save_wvm
 
         with atomic.atomic_path(out / "final") as tmp:
-            save_wvm(model, tmp, metadata=meta)
+            save_wvm(m_full, tmp, metadata=meta, state_dict=msd)
             (tmp / "curate.json").write_text(json.dumps({**meta, "step": step, "config_hash": chash,
                                                          "encoders_dir": "../encoders"}, indent=2))
         plot = write_csv_and_plot(out)

@@ -62,6 +62,13 @@ def test_stream_deterministic_and_resumable(encoded):
     r1 = [x for (x, _, _), _ in zip(ShardStream(shards, 0, 4, 1, 2).iterate(), range(n // 2))]
     ep0 = sorted((s["meta"]["episode_key"], s["meta"]["anchor"]) for s in r0 + r1)
     assert ep0 == sorted((k, a) for k, a, e, _ in full if e == 0)
+    # across epoch ends (whatever the epoch size) two ranks interleave the global stream exactly
+    key = lambda s: (s["meta"]["episode_key"], s["meta"]["anchor"])
+    g = [key(s) for (s, _, _), _ in zip(ShardStream(shards, 0, 4).iterate(), range(2 * n + 1))]
+    r0 = [key(s) for (s, _, _), _ in zip(ShardStream(shards, 0, 4, 0, 2).iterate(), range(n + 1))]
+    r1 = [key(s) for (s, _, _), _ in zip(ShardStream(shards, 0, 4, 1, 2).iterate(), range(n))]
+    assert [x for pair in zip(r0, r1 + [None]) for x in pair if x is not None] == g
+    assert ShardStream(shards, 0, 4).advance(0, n - 1, 2) == (1, 1)
 
 
 def test_sigkill_and_resume_continue_the_same_loss_trajectory(encoded, tmp_path):
@@ -129,6 +136,33 @@ def test_ray_train_two_workers(encoded, tmp_path, ray_local):
     rows = read_log(tmp_path / "dp" / "train" / "log.jsonl")
     assert s["steps"] == 2 and [x["samples"] for x in rows] == [8, 16]
     assert (tmp_path / "dp" / "train" / "final" / "model.safetensors").exists()
+
+
+def test_fsdp_two_workers_match_ddp_and_resume(encoded, tmp_path, ray_local):
+    """train.strategy fsdp (FSDP2 per MoT layer, + activation checkpointing) takes the same
+    steps as the all-reduce path, writes the same checkpoint format, and resumes from it."""
+    from curate import atomic
+    from curate.models.checkpoint import load_wvm
+
+    kw = dict(steps=4, checkpoint_every=2, workers=2)
+    run_train(_recipe(encoded, tmp_path / "ddp", **kw), quiet=True)
+    r = _recipe(encoded, tmp_path / "fsdp", strategy="fsdp", **kw)
+    r["model"] = {**r["model"], "grad_checkpointing": True}
+    run_train(r, quiet=True)
+    out = tmp_path / "fsdp" / "train"
+    ddp, fs = read_log(tmp_path / "ddp" / "train" / "log.jsonl"), read_log(out / "log.jsonl")
+    assert [x["step"] for x in fs] == [1, 2, 3, 4]
+    for k in ("loss", "value_loss", "video_loss", "grad_norm"):
+        assert np.allclose([x[k] for x in fs], [x[k] for x in ddp], rtol=1e-4, atol=1e-6), k
+    a = load_wvm(tmp_path / "ddp" / "train" / "final").state_dict()
+    b = load_wvm(out / "final").state_dict()
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
+    # resume the sharded run from its step-2 checkpoint: steps 3-4 come out the same
+    atomic.write_json(out / "latest.json", {"step": 2, "path": "checkpoints/step_0000002"})
+    run_train(r, quiet=True)
+    again = read_log(out / "log.jsonl")
+    assert [x["step"] for x in again] == [1, 2, 3, 4]
+    assert np.allclose([x["loss"] for x in again], [x["loss"] for x in fs], rtol=1e-5, atol=1e-7)
 
 
 def test_checkpoint_scores_with_curate_score(encoded, tmp_path, ray_local):
