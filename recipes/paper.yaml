@@ -3,6 +3,28 @@
 output: out/paper
 seed: 0
 resolution: [256, 256]          # [width, height] of the frames the VAE sees
+# model + train: paper scale (Appendix A). Wan2.2-TI2V-5B and umT5-xxl from local folders;
+# 32 GPUs x 8 windows x 4 accumulation = global batch 1024, FSDP2 sharding per MoT layer
+# with activation checkpointing, bf16 autocast on GPU.
+model:
+  preset: wvm-5b
+  wan_dir: /models/Wan2.2-TI2V-5B      # diffusion_pytorch_model-0000X-of-00003.safetensors + index
+  vae: wan2.2-vae
+  vae_path: /models/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
+  text: umt5-xxl
+  text_path: /models/umt5-xxl          # tokenizer + encoder
+  lam: 1.0
+  prefix_p: 0.5
+  grad_checkpointing: true
+train:
+  steps: 30000
+  batch_size: 8
+  grad_accum: 4
+  workers: 32
+  strategy: fsdp
+  use_gpu: true
+  lr: 1.0e-4
+  warmup_steps: 500
 ingest:
   episodes_per_shard: 64
   frame_quality: 95
