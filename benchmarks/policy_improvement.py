@@ -71,25 +71,32 @@ def modes_for(n: int, kind: str) -> list[str]:
     return ["hesitation" if i % 2 == 0 else "retry" for i in range(n)]
 
 
-def build_data(out: Path, task: str, args, timings: dict) -> tuple[Path, Path]:
+def build_data(out: Path, task: str, args, timings: dict) -> tuple[Path, Path, Path]:
+    """(suboptimal set, expert set for the expert-only BC reference, expert set the WVM trains on)."""
     sub, exp = out / "data" / f"{task}_suboptimal", out / "data" / f"{task}_expert"
-    for root, kind, n, seed in ((sub, "suboptimal", args.n_sub, 1), (exp, "expert", args.n_expert, 2)):
+    wexp = out / "data" / f"{task}_wvm_expert"
+    n_w = args.n_wvm_expert if args.value == "wvm" and not args.wvm_checkpoint else 0
+    for root, kind, n, seed in ((sub, "suboptimal", args.n_sub, 1), (exp, "expert", args.n_expert, 2),
+                                (wexp, "expert", n_w, 3)):
         if n == 0 or (root / "meta/info.json").exists() and recorder.annotations_path(root).exists():
             continue
         t0 = time.perf_counter()
         s = recorder.record(root, task, modes_for(n, kind), seed=seed)
         s["wall_s"] = round(time.perf_counter() - t0, 1)
         timings.setdefault("data", {})[f"{task}/{kind}"] = s
-        log(f"{task}: recorded {kind}: {s}")
-    return sub, exp
+        log(f"{task}: recorded {kind} ({root.name}): {s}")
+    return sub, exp, wexp
 
 
-def get_values(task: str, sub: Path, exp: Path, out: Path, args) -> tuple[np.ndarray, str]:
+def get_values(task: str, sub: Path, wexp: Path, out: Path, args) -> tuple[np.ndarray, str]:
     if args.value == "oracle":
         return curation.oracle_values(sub), ORACLE_LABEL
-    v, _q = curation.wvm_values(sub, exp, out / "wvm" / task, args.wvm_train_recipe, args.wvm_score_recipe,
-                                args.wvm_checkpoint)
-    return v, "WVM (curate train on the expert set, curate score)"
+    t0 = time.perf_counter()
+    ck = args.wvm_checkpoint and args.wvm_checkpoint.replace("{task}", task)
+    v, _q = curation.wvm_values(task, sub, wexp, out / "wvm" / task, vae_path=args.wvm_vae, steps=args.wvm_steps,
+                                checkpoint=ck, log=log)
+    log(f"{task}: WVM values in {time.perf_counter() - t0:.0f} s")
+    return v, f"WVM (curate train on {args.n_wvm_expert} expert demos, curate score)"
 
 
 def seg_stats(sub: Path, values: np.ndarray) -> dict:
@@ -207,14 +214,18 @@ def main(argv=None) -> int:
     p.add_argument("--curate-cli", default=os.environ.get("CURATE_CLI", "curate"),
                    help="how to call the curate CLI (an environment with curate's dependencies), "
                         "e.g. '.venv/bin/python -m curate.cli'")
-    p.add_argument("--wvm-train-recipe", default=None, help="--value wvm: recipe whose sources are the expert set")
-    p.add_argument("--wvm-score-recipe", default=None, help="--value wvm: recipe whose sources are the suboptimal set")
-    p.add_argument("--wvm-checkpoint", default=None, help="--value wvm: skip training, score with this checkpoint")
+    p.add_argument("--n-wvm-expert", type=int, default=100,
+                   help="--value wvm: expert demos per task that the WVM trains on (a separate set, seed 3)")
+    p.add_argument("--wvm-steps", type=int, default=8000, help="--value wvm: curate train steps")
+    p.add_argument("--wvm-vae", default=str(curation.WVM_VAE), help="--value wvm: vae-small weights")
+    p.add_argument("--wvm-checkpoint", default=None,
+                   help="--value wvm: skip training, score with this checkpoint ({task} is replaced)")
     p.add_argument("--summarise-only", action="store_true", help="only rebuild the table/plot from runs.jsonl")
     p.add_argument("--quick", action="store_true", help="smoke run: 6 demos, 2 experts, 1 seed, 3 episodes, 200 steps")
     args = p.parse_args(argv)
     if args.quick:
         args.n_sub, args.n_expert, args.seeds, args.episodes, args.steps = 6, 2, 1, 3, 200
+        args.n_wvm_expert, args.wvm_steps = 4, 50
     import shlex
 
     if args.summarise_only:   # rebuild results.{md,json,png} from runs.jsonl
@@ -243,9 +254,9 @@ def main(argv=None) -> int:
     runs = load_runs(runs_path)
     value_label, seg = None, {}
     for task in args.tasks:
-        sub, exp = build_data(out, task, args, timings)
+        sub, exp, wexp = build_data(out, task, args, timings)
         tpath.write_text(json.dumps(timings, indent=1))
-        values, value_label = get_values(task, sub, exp, out, args)
+        values, value_label = get_values(task, sub, wexp, out, args)
         seg[task] = seg_stats(sub, values)
         log(f"{task}: values from {value_label}; {seg[task]}")
         dirs = {}

@@ -7,9 +7,9 @@ the dataset's global ``index``):
   recorder's annotations (piecewise linear through (0,0), (m,v_m), (n,v_n), (T-1,1)).
   A **stand-in** to develop and test the pipeline: every result computed with it must be
   labelled "oracle progress, not WVM".
-* ``wvm_values(...)`` -- ``curate train`` on the expert set, ``curate score`` on the
-  suboptimal set, read ``quality/values.parquet``.  One function call; it raises
-  ``CurateCommandMissing`` while those commands do not exist on this branch.
+* ``wvm_values(...)`` -- ``curate ingest`` + ``curate train`` on an expert set,
+  ``curate ingest`` + ``curate score`` on the suboptimal set (recipes written by
+  ``wvm_recipe``), read ``quality/values.parquet``.
 
 Curation (``curate_variant``): ``vanilla`` (the source dataset, no sidecar), ``binary``
 (keep Δ ≥ 0), ``top`` (keep the top 70 % of chunks by Δ, one κ over the training set) and
@@ -38,10 +38,6 @@ from curate.value.advantage import awr_weights, chunk_delta, filter_weights, top
 
 VARIANTS = ("vanilla", "binary", "top", "awr")
 H, TAU, CLIP, TOP = 10, 10.0, 2.0, 0.7   # RoboSuite settings, paper Appendix E
-
-
-class CurateCommandMissing(RuntimeError):
-    pass
 
 
 # --------------------------------------------------------------------------- dataset io
@@ -86,39 +82,55 @@ def oracle_values(root: str | Path) -> np.ndarray:
     return v
 
 
-def wvm_values(sub_root: str | Path, expert_root: str | Path, workdir: str | Path,
-               train_recipe: str | Path | None = None, score_recipe: str | Path | None = None,
-               checkpoint: str | Path | None = None) -> tuple[np.ndarray, Path]:
-    """The WVM value source: ``curate train TRAIN_RECIPE`` (its sources: the expert set) and
-    ``curate score SCORE_RECIPE --checkpoint CKPT`` (its sources: the suboptimal set), then
-    ``quality/values.parquet`` aligned with read_frames(sub_root).  Returns (values, quality dir);
-    the quality dir goes straight to ``curate filter``.
+WVM_VAE = Path(__file__).resolve().parents[2] / "curate/assets/demo_model/vae-small-synth.safetensors"
 
-    NOT EXERCISED YET: ``curate train`` / ``curate score`` live on the encode / score branches
-    and are recipe driven; this raises CurateCommandMissing until they are merged here."""
-    for cmd in ("train", "score"):
-        if not _have_command(cmd):
-            raise CurateCommandMissing(f"`curate {cmd}` is not available on this branch yet")
-    if train_recipe is None or score_recipe is None:
-        raise CurateCommandMissing("wvm_values needs a train recipe (expert set) and a score recipe (suboptimal set)")
+
+def wvm_recipe(path: Path, output: Path, name: str, root: Path, *, vae_path: str | Path, steps: int,
+               seed: int = 0) -> Path:
+    """A curate recipe for one robosuite dataset: 10 fps, 64 px agentview, H = 10 chunks, the
+    demo's small WVM (wvm-tiny, vae-small, text-tiny, λ = 0, p = 0.5) trained for ``steps``."""
+    import yaml
+
+    r = {"output": str(output), "seed": seed, "resolution": [64, 64],
+         "sources": [{"name": name, "format": "lerobot", "path": str(Path(root).resolve()), "fps": 10,
+                      "camera": "observation.images.agentview", "embodiment": "panda", "action_chunk": H,
+                      "holdout": {"rule": "none"}}],
+         "ingest": {"episodes_per_shard": 16},
+         "encode": {"window_stride": 2, "rewind_ratio": 0.5, "plateau_ratio": 0.1, "shard_max_samples": 500},
+         "model": {"preset": "wvm-tiny", "vae": "vae-small", "vae_path": str(vae_path), "text": "text-tiny",
+                   "lam": 0.0, "prefix_p": 0.5},
+         "train": {"steps": int(steps), "batch_size": 32, "lr": 2e-3, "warmup_steps": 200,
+                   "checkpoint_every": 2000, "threads": 1},
+         "score": {"samples": 4}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(r, sort_keys=False))
+    return path
+
+
+def wvm_values(task: str, sub_root: str | Path, expert_root: str | Path, workdir: str | Path, *,
+               vae_path: str | Path = WVM_VAE, steps: int = 8000, checkpoint: str | Path | None = None,
+               log=None) -> tuple[np.ndarray, Path]:
+    """The WVM value source, through the curate CLI: ``curate ingest`` (catalog, frames,
+    value windows) + ``curate train`` on the expert set, then ``curate ingest --no-encode`` +
+    ``curate score`` on the suboptimal set. Returns (values aligned with read_frames(sub_root),
+    quality dir for ``curate filter``). Every step resumes: a rerun skips finished work."""
     workdir = Path(workdir)
+    tr = wvm_recipe(workdir / "expert.yaml", workdir / "expert", f"{task}_expert", Path(expert_root),
+                    vae_path=vae_path, steps=steps)
+    sc = wvm_recipe(workdir / "sub.yaml", workdir / "sub", f"{task}_suboptimal", Path(sub_root),
+                    vae_path=vae_path, steps=steps)
     if checkpoint is None:
-        curate_cli("train", str(train_recipe), "--out", str(workdir / "expert"))
-        checkpoint = workdir / "expert" / "train"
-    curate_cli("score", str(score_recipe), "--checkpoint", str(checkpoint), "--out", str(workdir / "sub"))
+        curate_cli("--num-cpus", "2", "ingest", str(tr), log=log)
+        if not (workdir / "expert" / "train" / "final" / "model.safetensors").exists():
+            curate_cli("train", str(tr), log=log)
+        checkpoint = workdir / "expert" / "train" / "final"
+    curate_cli("--num-cpus", "2", "ingest", str(sc), "--no-encode", log=log)
+    curate_cli("--num-cpus", "2", "score", str(sc), "--checkpoint", str(checkpoint), log=log)
     q = workdir / "sub" / "quality"
     vals = pq.read_table(q / "values.parquet", columns=["index", "value"]).to_pydict()
     by_index = dict(zip(vals["index"], vals["value"]))
     fr = read_frames(sub_root)
     return np.array([by_index[int(i)] for i in fr["index"]], np.float64), q
-
-
-def _have_command(name: str) -> bool:
-    try:
-        r = subprocess.run([*(CURATE or ["curate"]), name, "--help"], capture_output=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return r.returncode == 0
 
 
 # --------------------------------------------------------------------------- weights

@@ -157,3 +157,18 @@ def test_real_curate_filter_matches_standin(sub, tmp_path, variant):
     wa = bc.load_chunks(real, H=10).weights
     wb = bc.load_chunks(tmp_path / "standin", H=10).weights
     np.testing.assert_allclose(wa, wb, rtol=1e-6)
+
+
+def test_wvm_recipe_is_a_valid_curate_recipe(tmp_path):
+    """The recipes the WVM value source writes pass curate's own validation and name the set."""
+    import yaml
+
+    from curate.recipe import validate
+
+    p = curation.wvm_recipe(tmp_path / "r.yaml", tmp_path / "o", "Lift_expert", tmp_path / "data",
+                            vae_path=curation.WVM_VAE, steps=123)
+    r = validate(yaml.safe_load(p.read_text()))
+    (src,) = r["sources"]
+    assert src["name"] == "Lift_expert" and src["action_chunk"] == curation.H and src["fps"] == 10
+    assert r["train"]["steps"] == 123 and r["model"]["preset"] == "wvm-tiny"
+    assert curation.WVM_VAE.is_file()
