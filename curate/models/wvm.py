@@ -70,6 +70,7 @@ class WVMConfig:
     n_bins: int = 51
     lam: float = 1.0              # video loss weight (0 disables the video loss)
     prefix_p: float = 0.5         # prefix randomization probability
+    prefix_keep_start: bool = False  # never randomize a prefix before the episode start (exactly 0 at inference too)
     tau_sampling: str = "uniform"
     attn_impl: str = "split"      # 'split' | 'joint'
     grad_checkpointing: bool = False
@@ -329,6 +330,8 @@ class WVM(nn.Module):
         prefix, chunk = values[:, 0], values[:, 1:]
         if p > 0:
             swap = torch.rand(B, device=dev, generator=generator) < p
+            if cfg.prefix_keep_start and "prefix_exact" in batch:
+                swap &= ~batch["prefix_exact"].to(dev)
             prefix = torch.where(swap, torch.rand(B, device=dev, generator=generator), prefix)
         zeros = torch.zeros(B, 1, device=dev)
         if cfg.head == "flow":

@@ -65,7 +65,7 @@ TRAIN_DEFAULTS = {
     "strategy": "ddp",
 }
 MODEL_DEFAULTS = {
-    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "video_init": None,
+    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "video_init": None,
     "freeze_video": False, "wan_dir": None, "tau_sampling": "uniform", "grad_checkpointing": False,
     "attn_impl": "split",
 }
@@ -96,6 +96,7 @@ def build_model_config(recipe: dict, text_dim: int | None = None, device_type: s
     video_init = m["video_init"] or ("wan" if m["wan_dir"] else "scratch")
     bf16 = (device_type == "cuda") if t["bf16"] is None else bool(t["bf16"])
     cfg = get_wvm_config(m["preset"], head=m["head"], lam=float(m["lam"]), prefix_p=float(m["prefix_p"]),
+                         prefix_keep_start=bool(m["prefix_keep_start"]),
                          video_init=video_init, freeze_video=bool(m["freeze_video"]),
                          tau_sampling=m["tau_sampling"], grad_checkpointing=bool(m["grad_checkpointing"]),
                          attn_impl=m["attn_impl"], bf16=bf16)
@@ -173,15 +174,19 @@ class ShardStream:
             epoch, pos = epoch + 1, 0
 
 
-def collate(samples: list[dict], text_table: dict, text_len: int) -> dict:
+def collate(samples: list[dict], text_table: dict, text_len: int, h: int = 4) -> dict:
+    """``prefix_exact`` marks rising windows whose prefix frame precedes the episode (value 0
+    by definition, at inference too: ``model.prefix_keep_start`` never randomizes those)."""
     import torch
 
     from ..models.text import pad_embeddings
 
     embs = [text_table[s["meta"]["task_key"]] for s in samples]
     text, lens = pad_embeddings(embs, text_len)
+    exact = [s["meta"].get("pattern", "rising") == "rising" and int(s["meta"]["anchor"]) < h for s in samples]
     return {"cur": torch.stack([s["cur"] for s in samples]), "fut": torch.stack([s["fut"] for s in samples]),
-            "values": torch.stack([s["values"] for s in samples]), "text": text, "text_lens": lens}
+            "values": torch.stack([s["values"] for s in samples]), "text": text, "text_lens": lens,
+            "prefix_exact": torch.tensor(exact)}
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -489,7 +494,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
                 for _ in range(B):
                     s, epoch, pos = next(it)
                     samples.append(s)
-                batch = {k: v.to(device) for k, v in collate(samples, table, text_len).items()}
+                batch = {k: v.to(device) for k, v in collate(samples, table, text_len, cfg.h).items()}
                 outd = model.training_loss(batch, generator=gen)
                 (outd["loss"] / accum).backward()
                 for k in sums:

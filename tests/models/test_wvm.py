@@ -136,6 +136,19 @@ def test_training_loss_backward_and_switches():
     assert m.value.blocks[0].self_attn.q.weight.grad is not None
 
 
+def test_prefix_keep_start_never_randomizes_exact_prefixes():
+    """With p = 1 every prefix is replaced by U[0,1] — except, under prefix_keep_start, those
+    marked exact (the prefix frame precedes the episode): their loss is the p = 0 loss."""
+    cur, fut, text, lens, *_ = _inputs()
+    batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5, generator=torch.Generator().manual_seed(3)), text=text,
+                 text_lens=lens, prefix_exact=torch.tensor([True, True]))
+    loss = lambda m, p: m.training_loss(batch, generator=torch.Generator().manual_seed(0), prefix_p=p)["loss"]
+    m, plain = _model(prefix_keep_start=True).eval(), _model(prefix_keep_start=False).eval()
+    clean = loss(plain, 1e-12)  # p > 0 draws the same random numbers, but swaps nothing
+    assert torch.allclose(loss(m, 1.0), clean)
+    assert not torch.allclose(loss(plain, 1.0), clean)
+
+
 def test_grad_checkpointing_same_grads():
     cur, fut, text, lens, *_ = _inputs()
     batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5, generator=torch.Generator().manual_seed(3)), text=text, text_lens=lens)
