@@ -38,16 +38,18 @@ def shard(model, world: int, device_type: str = "cpu"):
 
 
 def full_state(model, opt, rank: int) -> tuple[dict | None, dict | None]:
-    """Gathered (model state dict, index-keyed optimizer state dict) on rank 0, (None, None)
-    elsewhere. Collective."""
+    """Gathered (model state dict, index-keyed optimizer state dict, or None without ``opt``)
+    on rank 0, (None, None) elsewhere. Collective."""
     from torch.distributed.checkpoint.state_dict import (StateDictOptions, get_model_state_dict,
                                                          get_optimizer_state_dict)
 
     o = StateDictOptions(full_state_dict=True, cpu_offload=True)
     msd = get_model_state_dict(model, options=o)
-    osd = get_optimizer_state_dict(model, opt, options=o)
+    osd = get_optimizer_state_dict(model, opt, options=o) if opt is not None else None
     if rank != 0:
         return None, None
+    if osd is None:
+        return msd, None
     idx = {n: i for i, n in enumerate(_trainable_names(model))}
     return msd, {"state": {idx[k]: v for k, v in osd["state"].items()},
                  "param_groups": [{**g, "params": [idx[k] for k in g["params"]]} for g in osd["param_groups"]]}

@@ -452,19 +452,21 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     if opt_sd is not None:
         fsdp.load_optimizer(model, opt, opt_sd) if sharded else opt.load_state_dict(opt_sd)
 
-    def gathered():
-        """(model, state dict, optimizer state) to save or validate: the model itself unsharded;
-        with FSDP an unsharded copy on rank 0 (collective)."""
+    def gathered(with_opt: bool = True):
+        """(model state dict, optimizer state dict) to save: (None = the model's own, …)
+        unsharded; with FSDP gathered to rank 0 (a collective: every rank calls it)."""
         if not sharded:
-            return model, None, opt.state_dict()
-        msd, osd = fsdp.full_state(model, opt, rank)
-        if rank != 0:
-            return None, None, None
+            return None, opt.state_dict() if with_opt else None
+        return fsdp.full_state(model, opt if with_opt else None, rank)
+
+    def unsharded(msd):
+        if msd is None:
+            return model
         from ..models.wvm import WVM
 
         full = WVM(cfg).to(device)
         full.load_state_dict(msd)
-        return full, msd, osd
+        return full
 
     from ..shards import read_index
 
@@ -537,14 +539,14 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
             do_ck = bool(ck_every and step % ck_every == 0) or step == total
             do_val = bool(v_every and (step % v_every == 0 or step == total))
             if do_ck or do_val:
-                m_full, msd, osd = gathered()
+                msd, osd = gathered(with_opt=do_ck)
                 if rank == 0 and do_ck:
                     state = {"step": step, "epoch": epoch, "pos": pos, "lr": lr, "config_hash": chash,
                              "world": world, "batch_size": B, "grad_accum": accum}
-                    save_checkpoint(out, m_full, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd)
+                    save_checkpoint(out, model, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd)
                 if rank == 0 and do_val:
-                    validate(recipe, m_full, out, step)
-                del m_full, msd, osd
+                    validate(recipe, unsharded(msd), out, step)
+                del msd, osd
                 if dist is not None:
                     dist.barrier()
     finally:
@@ -553,12 +555,12 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         if flog is not None:
             flog.close()
     summary = {"steps": step, "seconds": time.monotonic() - t0}
-    m_full, msd, _ = gathered()
+    msd, _ = gathered(with_opt=False)
     if rank == 0:
         from ..models.checkpoint import save_wvm
 
         with atomic.atomic_path(out / "final") as tmp:
-            save_wvm(m_full, tmp, metadata=meta, state_dict=msd)
+            save_wvm(model, tmp, metadata=meta, state_dict=msd)
             (tmp / "curate.json").write_text(json.dumps({**meta, "step": step, "config_hash": chash,
                                                          "encoders_dir": "../encoders"}, indent=2))
         plot = write_csv_and_plot(out)
