@@ -99,6 +99,21 @@ def get_values(task: str, sub: Path, wexp: Path, out: Path, args) -> tuple[np.nd
     return v, f"WVM (curate train on {args.n_wvm_expert} expert demos, curate score)"
 
 
+def value_bench(task: str, out: Path) -> dict | None:
+    """Suboptimal-Value-Bench of the WVM values on the suboptimal set (``curate bench`` with
+    the recorder's annotations, linear-in-time baseline): {metric: {"wvm": x, "linear": y}}."""
+    quality = out / "wvm" / task / "sub" / "quality"
+    if not (quality / "values.parquet").exists():
+        return None
+    dest = out / "wvm" / task / "bench"
+    curation.curate_cli("bench", "--values", str(quality), "--annotations",
+                        str(recorder.annotations_path(out / "data" / f"{task}_suboptimal")),
+                        "--baseline", "linear", "--out", str(dest), "--overwrite")
+    tables = json.loads((dest / "metrics.json").read_text())["tables"]
+    return {m: {"wvm": t["model"]["Average"]["mean"], "linear": t["linear"]["Average"]["mean"]}
+            for m, t in tables.items() if t["model"]["Average"]["n"]}
+
+
 def seg_stats(sub: Path, values: np.ndarray) -> dict:
     """How the value source ranks the injected segments: mean Δ inside / outside them."""
     fr = curation.read_frames(sub)
@@ -158,6 +173,13 @@ def summarise(runs: list[dict], tasks, variants, value_label: str, out: Path, me
         fails = "-" if not o else f"{o.get('reach', 0)}/{o.get('lift', 0)}/{o.get('carry', 0)}"
         lines.append(f"| {r['task']} | {names[r['variant']]} | {r['mean']:.3f} | [{max(0, r['ci_lo']):.3f}, "
                      f"{min(1, r['ci_hi']):.3f}] | {r['seeds']} | {per} | {dv} | {steps} | {fails} |")
+    vb = meta.get("value_bench") or {}
+    if any(vb.values()):
+        lines += ["", "Value quality on the suboptimal set (`curate bench`, Suboptimal-Value-Bench):", "",
+                  "| task | metric | WVM | linear in time |", "|---|---|---|---|"]
+        for task, ms in vb.items():
+            for m, d in (ms or {}).items():
+                lines.append(f"| {task} | {m} | {d['wvm']:.3f} | {d['linear']:.3f} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot(table, tasks, variants, value_label, out / "results.png", names)
     return res
@@ -233,6 +255,8 @@ def main(argv=None) -> int:
         old = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
         runs = [r for r in load_runs(out / "runs.jsonl") if r["task"] in args.tasks and r["variant"] in args.variants]
         meta = {k: v for k, v in old.items() if k not in ("value_source", "table", "runs")}
+        curation.CURATE = shlex.split(args.curate_cli)
+        meta["value_bench"] = {t: value_bench(t, out) for t in args.tasks}
         summarise(runs, args.tasks, args.variants, runs[0]["value_source"], out, meta)
         print((out / "results.md").read_text())
         return 0
@@ -252,12 +276,15 @@ def main(argv=None) -> int:
             log(f"cost probe: {timings['costs'][task]}")
     runs_path = out / "runs.jsonl"
     runs = load_runs(runs_path)
-    value_label, seg = None, {}
+    value_label, seg, vbench = None, {}, {}
     for task in args.tasks:
         sub, exp, wexp = build_data(out, task, args, timings)
         tpath.write_text(json.dumps(timings, indent=1))
         values, value_label = get_values(task, sub, wexp, out, args)
         seg[task] = seg_stats(sub, values)
+        if args.value == "wvm":
+            vbench[task] = value_bench(task, out)
+            log(f"{task}: value bench {vbench[task]}")
         log(f"{task}: values from {value_label}; {seg[task]}")
         dirs = {}
         quality = None
@@ -298,7 +325,8 @@ def main(argv=None) -> int:
     runs = [r for r in runs if r["task"] in args.tasks and r["variant"] in args.variants]
     timings["total_wall_s_this_invocation"] = round(time.perf_counter() - t_all, 1)
     tpath.write_text(json.dumps(timings, indent=1))
-    meta = {"config": {k: v for k, v in vars(args).items()}, "segment_deltas": seg, "timings": timings,
+    meta = {"config": {k: v for k, v in vars(args).items()}, "segment_deltas": seg, "value_bench": vbench,
+            "timings": timings,
             "H": curation.H, "tau": curation.TAU, "clip": curation.CLIP, "top": curation.TOP}
     res = summarise(runs, args.tasks, args.variants, value_label, out, meta)
     log("results:\n" + (out / "results.md").read_text())
