@@ -46,9 +46,15 @@ def _clips(frames: list[np.ndarray], rng: np.random.Generator, batch: int, crop:
     return torch.from_numpy(np.stack(out)).permute(0, 4, 1, 2, 3).float().div(127.5).sub(1.0)
 
 
+def motion_weights(x: torch.Tensor, weight: float) -> torch.Tensor:
+    """Per-pixel loss weights [B, 1, T, H, W] for clips x [B, 3, T, H, W]: 1 + ``weight`` ×
+    the pixel's deviation from the clip's temporal mean (0 where nothing moves)."""
+    return 1.0 + weight * (x - x.mean(2, keepdim=True)).abs().mean(1, keepdim=True)
+
+
 def pretrain_vae(out: str | Path, *, episodes: int = 400, seed: int = 11, resolution: int = 64, steps: int = 1000,
                  batch: int = 16, crop: int = 32, lr: float = 3e-3, warmup: int = 50, threads: int | None = None,
-                 log: Callable[[str], None] = print) -> Path:
+                 motion_weight: float = 0.0, log: Callable[[str], None] = print) -> Path:
     """Train ``vae-small`` on ``episodes`` expert episodes rendered for ``seed``; write
     ``out`` (safetensors, bf16) and ``out`` + ``.json`` (provenance and the loss curve)."""
     from safetensors.torch import save_file
@@ -76,7 +82,8 @@ def pretrain_vae(out: str | Path, *, episodes: int = 400, seed: int = 11, resolu
         x = _clips(frames, rng, batch, crop)
         z = model.encode(x)
         rec = model.decode(z + 0.1 * torch.randn_like(z))
-        loss_rec = (rec - x).abs().mean() + (rec - x).pow(2).mean()
+        err = (rec - x).abs() + (rec - x).pow(2)
+        loss_rec = (err * motion_weights(x, motion_weight)).mean() if motion_weight else err.mean()
         loss = loss_rec + 1e-3 * z.pow(2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -95,7 +102,7 @@ def pretrain_vae(out: str | Path, *, episodes: int = 400, seed: int = 11, resolu
         save_file(sd, str(tmp), metadata={"preset": "vae-small", "trained_on": "curate.synth expert frames"})
     atomic.write_json(out.with_suffix(".json"), {
         "preset": "vae-small", "episodes": episodes, "seed": seed, "resolution": resolution, "steps": steps,
-        "batch": batch, "crop": crop, "lr": lr, "warmup": warmup, "seconds": round(time.monotonic() - t0, 1),
+        "batch": batch, "crop": crop, "lr": lr, "warmup": warmup, "motion_weight": motion_weight, "seconds": round(time.monotonic() - t0, 1),
         "torch": torch.__version__, "final_reconstruction": float(np.mean(curve[-50:])), "curve": curve})
     return out
 
@@ -109,9 +116,12 @@ def main(argv: list[str] | None = None) -> None:
                  ("threads", 2)):
         ap.add_argument(f"--{k}", type=int, default=v)
     ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--motion-weight", type=float, default=0.0,
+                    help="extra reconstruction weight on pixels that move within the clip")
     a = ap.parse_args(argv)
     pretrain_vae(a.out, episodes=a.episodes, seed=a.seed, resolution=a.resolution, steps=a.steps, batch=a.batch,
-                 crop=a.crop, lr=a.lr, threads=a.threads, log=lambda s: print(s, flush=True))
+                 crop=a.crop, lr=a.lr, threads=a.threads, motion_weight=a.motion_weight,
+                 log=lambda s: print(s, flush=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

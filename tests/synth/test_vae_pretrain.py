@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 
 from curate.models.configs import get_vae_config
 from curate.models.wan_vae import WanVAE
-from curate.synth.vae_pretrain import pretrain_vae
+from curate.synth.vae_pretrain import motion_weights, pretrain_vae
 from curate.textstore import load_vae, save_vae
 
 
@@ -43,3 +43,12 @@ def test_small_vae_weights_are_copied_into_the_encode_folder(tmp_path):
     vae, cfg = load_vae(tmp_path / "enc" / "vae")
     assert cfg["weights_sha256"] == info["weights_sha256"]
     assert torch.equal(vae.state_dict()["conv1.weight"], load_file(tmp_path / "enc" / "vae" / "model.safetensors")["conv1.weight"].float())
+
+
+def test_motion_weights_up_weight_moving_pixels_only():
+    x = torch.zeros(1, 3, 5, 8, 8)
+    x[0, :, 2, 3, 4] = 1.0  # one pixel lights up in one frame
+    w = motion_weights(x, 10.0)
+    assert w.shape == (1, 1, 5, 8, 8)
+    assert torch.all(w[0, 0, :, 0, 0] == 1.0)          # static pixel: weight 1
+    assert w[0, 0, 2, 3, 4] > w[0, 0, 0, 3, 4] > 1.0   # the moving pixel, most where it changed
