@@ -1,5 +1,5 @@
 # The WVM that `curate demo` ships (curate/assets/demo_model/): trained by `curate train` on
-# 1200 expert episodes of the embedded generator (seed 0), scored by the demo on a held-out
+# 2400 expert episodes of the embedded generator (seed 0), scored by the demo on a held-out
 # mix (seed 1). The exact commands, run from the repository root, are in
 # curate/assets/demo_model/COMMANDS.md; the demo's own in-run training (`curate demo --train`)
 # uses the same model and VAE on fewer episodes and steps (curate/assets/demo.yaml).
@@ -24,12 +24,13 @@ encode:
 model:
   preset: wvm-tiny
   vae: vae-small
-  vae_path: curate/assets/demo_model/vae-small-synth.safetensors   # python -m curate.synth.vae_pretrain
+  vae_path: curate/assets/demo_model/vae-small-synth-mw.safetensors   # python -m curate.synth.vae_pretrain --motion-weight 10
   text: text-tiny
   lam: 0.0          # video co-training off on CPU: ~4x cheaper steps (the paper uses 1.0)
   prefix_p: 0.5
+  prefix_keep_start: true   # the prefix before the first frame is exactly 0 at inference: never randomized
 train:
-  steps: 16000
+  steps: 32000
   batch_size: 32
   lr: 2.0e-3
   warmup_steps: 200

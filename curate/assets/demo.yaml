@@ -2,7 +2,7 @@
 # A tiny WVM trained on expert episodes only (rewinding supplies the plateaus and the
 # descents) scores a held-out mix of expert, hesitation and retry episodes.
 # model: shipped — the checkpoint in demo_model/ (made by `curate train` with
-#   recipes/demo_model.yaml on 1200 expert episodes; commands in demo_model/COMMANDS.md);
+#   recipes/demo_model.yaml on 2400 expert episodes; commands in demo_model/COMMANDS.md);
 # model: train (`curate demo --train`) — trained in the run on train_data with train: below.
 # `curate demo --out DIR` puts every path below under DIR (data in DIR/data/<source name>).
 output: out/demo
@@ -40,10 +40,11 @@ encode:
 model:
   preset: wvm-tiny
   vae: vae-small
-  vae_path: demo_model/vae-small-synth.safetensors   # relative to curate/assets; python -m curate.synth.vae_pretrain
+  vae_path: demo_model/vae-small-synth-mw.safetensors   # relative to curate/assets; python -m curate.synth.vae_pretrain
   text: text-tiny
   lam: 0.0          # video co-training off on CPU: ~4x cheaper steps (the paper uses 1.0)
   prefix_p: 0.5
+  prefix_keep_start: true
 score:
   samples: 4        # noise draws per window, averaged (and value_std); one Euler step each, as in the paper
 train:

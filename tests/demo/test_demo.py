@@ -40,8 +40,9 @@ def test_demo_quick(tmp_path, ray_local):
 @pytest.mark.slow
 def test_demo_shipped_model(tmp_path, ray_local):
     """The README's first command: the shipped checkpoint scores the held-out set. Measured
-    (README): Hesitation-RMSE 0.113 vs linear 0.095, Retry-VOC +0.40 vs -1.00, Expert-VOC
-    0.90; the bounds below guard those figures (CPU kernels may differ in the last bits)."""
+    (README): Hesitation-RMSE 0.084 vs linear 0.095, Retry-VOC +0.56 vs -1.00, Expert-VOC
+    0.99; the WVM must beat the linear baseline on all but Expert-VOC (where linear is 1 by
+    construction) and stay >= 0.95 there."""
     out = tmp_path / "demo"
     r = CliRunner().invoke(main, ["demo", "--out", str(out)])
     assert r.exit_code == 0, r.output
@@ -51,7 +52,8 @@ def test_demo_shipped_model(tmp_path, ray_local):
     assert not (out / "data" / "expert").exists() and not (out / "train").exists()
     m = s["metrics"]
     assert m["retry_voc"]["model"] > m["retry_voc"]["linear"] + 1.0
-    assert m["expert_voc"]["model"] > 0.85 and m["hesitation_rmse"]["model"] < 0.13
+    assert m["hesitation_rmse"]["model"] < m["hesitation_rmse"]["linear"] - 0.005
+    assert m["expert_voc"]["model"] > 0.95
     ann = pl.read_parquet(out / "data" / "evalset" / "annotations.parquet")
     assert ann.height == 48 and ann["type"].value_counts()["count"].to_list() == [16, 16, 16]
     vals = pl.read_parquet(out / "quality" / "values.parquet")
