@@ -83,7 +83,7 @@ def build_data(out: Path, task: str, args, timings: dict) -> tuple[Path, Path, P
         t0 = time.perf_counter()
         s = recorder.record(root, task, modes_for(n, kind), seed=seed)
         s["wall_s"] = round(time.perf_counter() - t0, 1)
-        timings.setdefault("data", {})[f"{task}/{kind}"] = s
+        timings.setdefault("data", {})[root.name] = s
         log(f"{task}: recorded {kind} ({root.name}): {s}")
     return sub, exp, wexp
 
@@ -95,7 +95,7 @@ def get_values(task: str, sub: Path, wexp: Path, out: Path, args) -> tuple[np.nd
     ck = args.wvm_checkpoint and args.wvm_checkpoint.replace("{task}", task)
     v, _q = curation.wvm_values(task, sub, wexp, out / "wvm" / task, vae_path=args.wvm_vae, steps=args.wvm_steps,
                                 checkpoint=ck, log=log)
-    log(f"{task}: WVM values in {time.perf_counter() - t0:.0f} s")
+    log(f"{task}: WVM values in {time.perf_counter() - t0:.0f} s (curate ingest + train + ingest + score)")
     return v, f"WVM (curate train on {args.n_wvm_expert} expert demos, curate score)"
 
 
