@@ -370,7 +370,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     import torch
 
     from ..models.checkpoint import build_wvm, load_wvm
-    from ..shards import shard_paths
+    from ..shards import read_index, shard_paths
     from ..textstore import read_table
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
@@ -449,8 +449,10 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
                             weight_decay=float(t_cfg["weight_decay"]))
-    if opt_sd is not None:
-        fsdp.load_optimizer(model, opt, opt_sd) if sharded else opt.load_state_dict(opt_sd)
+    if opt_sd is not None and sharded:
+        fsdp.load_optimizer(model, opt, opt_sd)
+    elif opt_sd is not None:
+        opt.load_state_dict(opt_sd)
 
     def gathered(with_opt: bool = True):
         """(model state dict, optimizer state dict) to save: (None = the model's own, …)
@@ -467,8 +469,6 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         full = WVM(cfg).to(device)
         full.load_state_dict(msd)
         return full
-
-    from ..shards import read_index
 
     stream = ShardStream(shard_paths(enc_dir), seed, int(t_cfg["shuffle_buffer"]), rank, world,
                          epoch_size=sum(int(s["samples"]) for s in read_index(enc_dir)) or None)
