@@ -93,7 +93,7 @@ def get_values(task: str, sub: Path, wexp: Path, out: Path, args) -> tuple[np.nd
         return curation.oracle_values(sub), ORACLE_LABEL
     t0 = time.perf_counter()
     ck = args.wvm_checkpoint and args.wvm_checkpoint.replace("{task}", task)
-    v, _q = curation.wvm_values(task, sub, wexp, out / "wvm" / task, vae_path=args.wvm_vae, steps=args.wvm_steps,
+    v, _ = curation.wvm_values(task, sub, wexp, out / "wvm" / task, vae_path=args.wvm_vae, steps=args.wvm_steps,
                                 checkpoint=ck, log=log)
     log(f"{task}: WVM values in {time.perf_counter() - t0:.0f} s (curate ingest + train + ingest + score)")
     return v, f"WVM (curate train on {args.n_wvm_expert} expert demos, curate score)"
@@ -102,7 +102,7 @@ def get_values(task: str, sub: Path, wexp: Path, out: Path, args) -> tuple[np.nd
 def value_bench(task: str, out: Path) -> dict | None:
     """Suboptimal-Value-Bench of the WVM values on the suboptimal set (``curate bench`` with
     the recorder's annotations, linear-in-time baseline): {metric: {"wvm": x, "linear": y}}."""
-    quality = out / "wvm" / task / "sub" / "quality"
+    quality = curation.wvm_quality_dir(out / "wvm" / task)
     if not (quality / "values.parquet").exists():
         return None
     dest = out / "wvm" / task / "bench"
@@ -255,8 +255,9 @@ def main(argv=None) -> int:
         old = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
         runs = [r for r in load_runs(out / "runs.jsonl") if r["task"] in args.tasks and r["variant"] in args.variants]
         meta = {k: v for k, v in old.items() if k not in ("value_source", "table", "runs")}
-        curation.CURATE = shlex.split(args.curate_cli)
-        meta["value_bench"] = {t: value_bench(t, out) for t in args.tasks}
+        if not meta.get("value_bench"):  # older results: run the bench once, then it is stored
+            curation.CURATE = shlex.split(args.curate_cli)
+            meta["value_bench"] = {t: value_bench(t, out) for t in args.tasks}
         summarise(runs, args.tasks, args.variants, runs[0]["value_source"], out, meta)
         print((out / "results.md").read_text())
         return 0
@@ -295,7 +296,7 @@ def main(argv=None) -> int:
             if args.value == "oracle":   # stand-in tables in curate score's schema
                 quality = curation.write_quality(sub, values, work, value_label)
             else:
-                quality = out / "wvm" / task / "sub" / "quality"
+                quality = curation.wvm_quality_dir(out / "wvm" / task)
         for v in args.variants:
             if v == "expert":
                 dirs[v] = exp

@@ -85,6 +85,11 @@ def oracle_values(root: str | Path) -> np.ndarray:
 WVM_VAE = Path(__file__).resolve().parents[2] / "curate/assets/demo_model/vae-small-synth.safetensors"
 
 
+def wvm_quality_dir(workdir: str | Path) -> Path:
+    """Where :func:`wvm_values` leaves ``curate score``'s tables of the suboptimal set."""
+    return Path(workdir) / "sub" / "quality"
+
+
 def wvm_recipe(path: Path, output: Path, name: str, root: Path, *, vae_path: str | Path, steps: int,
                seed: int = 0) -> Path:
     """A curate recipe for one robosuite dataset: 10 fps, 64 px agentview, H = 10 chunks, the
@@ -126,7 +131,7 @@ def wvm_values(task: str, sub_root: str | Path, expert_root: str | Path, workdir
         checkpoint = workdir / "expert" / "train" / "final"
     curate_cli("--num-cpus", "2", "ingest", str(sc), "--no-encode", log=log)
     curate_cli("--num-cpus", "2", "score", str(sc), "--checkpoint", str(checkpoint), log=log)
-    q = workdir / "sub" / "quality"
+    q = wvm_quality_dir(workdir)
     vals = pq.read_table(q / "values.parquet", columns=["index", "value"]).to_pydict()
     by_index = dict(zip(vals["index"], vals["value"]))
     fr = read_frames(sub_root)
