@@ -25,10 +25,21 @@ WVM_PRESETS = {
 }
 
 
-def get_wvm_config(name: str, **overrides) -> WVMConfig:
+def get_wvm_config(name: str, arch: dict | None = None, **overrides) -> WVMConfig:
+    """The preset, with ``arch`` (WVMConfig size fields, and ``video``: DiTConfig fields)
+    and then ``overrides`` replacing its fields."""
     if name not in WVM_PRESETS:
         raise KeyError(f"unknown WVM preset {name!r}; known: {sorted(WVM_PRESETS)}")
-    return replace(WVM_PRESETS[name](), **overrides)
+    cfg = WVM_PRESETS[name]()
+    arch = dict(arch or {})
+    video = dict(arch.pop("video", None) or {})
+    if "patch_size" in video:
+        video["patch_size"] = tuple(video["patch_size"])
+    for obj, kw in ((cfg, arch), (cfg.video, video)):
+        bad = sorted(set(kw) - set(obj.__dataclass_fields__))
+        if bad:
+            raise KeyError(f"model.arch: unknown {type(obj).__name__} field(s) {bad}")
+    return replace(cfg, video=replace(cfg.video, **video), **arch, **overrides)
 
 
 def get_vae_config(name: str):

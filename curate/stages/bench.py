@@ -15,6 +15,10 @@ frame grid are evaluated at the frames both sides have; frames used / annotated 
 Aggregation (paper Tables 1-3 layout): per dataset the mean over trajectories with a defined
 score, with the undefined count; "Average" is the mean of the per-dataset means.
 
+Paired comparison (with values and baselines): per metric, the model minus each baseline on
+the trajectories both score, pooled over datasets, with a bootstrap 95 % interval and the
+number of trajectories on which the model is better.
+
 Segment detection: a detection matches an annotated [m, n] of the same type and trajectory
 when IoU >= 0.3 (inclusive frame intervals); greedy by confidence, one-to-one.  Precision =
 matched detections / detections, recall = matched annotations / annotated segments, mean IoU
@@ -35,7 +39,8 @@ import pyarrow.parquet as pq
 from ..value import baselines as B
 from ..value.labels import gt_curve
 from .. import atomic
-from ..value.metrics import METRIC_LABEL, METRICS, MissingDataError, score_trajectory, summarize
+from ..value.metrics import (LOWER_IS_BETTER, METRIC_LABEL, METRICS, MissingDataError, paired_difference,
+                             score_trajectory, summarize)
 
 IOU_MATCH = 0.3
 MODEL = "model"
@@ -232,6 +237,16 @@ def render_tables(report: dict) -> str:
             name = f"**{d}**" if d == "Average" else d
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
+    if report.get("paired"):
+        lines.append(f"### {MODEL} − baseline (paired over trajectories, bootstrap 95 % CI)\n")
+        lines.append("| metric | baseline | difference | 95 % CI | model better |")
+        lines.append("|---|---|---|---|---|")
+        for met, per in report["paired"].items():
+            for b, x in per.items():
+                if x["mean"] is not None:
+                    lines.append(f"| {METRIC_LABEL[met]} | {b} | {x['mean']:+.3f} | [{x['lo']:+.3f}, {x['hi']:+.3f}] | "
+                                 f"{x['wins']}/{x['n']} |")
+        lines.append("")
     fr = report["frames"]
     lines.append("Frames used / annotated: " + ", ".join(
         f"{m}: {fr[m]['used']}/{fr[m]['annotated']}" for m in methods))
@@ -284,6 +299,21 @@ def _plots(out: Path, ann: list[dict], curves: dict, methods: list[str], per_typ
         plt.close(fig)
         paths.append(str(p))
     return paths
+
+
+def _paired(per_rows: list[dict], baselines: list[str]) -> dict:
+    """{metric: {baseline: paired_difference(model, baseline)}} over the scored trajectories."""
+    val = {(x["method"], x["dataset"], x["episode_index"]): x["value"] for x in per_rows}
+    out: dict = {}
+    for met in METRICS:
+        keys = [(x["dataset"], x["episode_index"]) for x in per_rows if x["method"] == MODEL and x["metric"] == met]
+        if not keys:
+            continue
+        nan = lambda v: math.nan if v is None else v
+        a = [nan(val[(MODEL, *k)]) for k in keys]
+        out[met] = {b: paired_difference(a, [nan(val[(b, *k)]) for k in keys], met in LOWER_IS_BETTER)
+                    for b in baselines}
+    return out
 
 
 def run_bench(values: str | Path | None, annotations: str | Path, out: str | Path | None = None,
@@ -344,6 +374,8 @@ def run_bench(values: str | Path | None, annotations: str | Path, out: str | Pat
         "trajectories": {ty: sum(1 for r in ann if r["type"] == ty) for ty in sorted({r["type"] for r in ann})},
         "aggregation": "per dataset: mean over trajectories with a defined score; Average: mean of dataset means",
     }
+    if MODEL in methods and len(methods) > 1:
+        report["paired"] = _paired(per_rows, methods[1:])
     if segments is not None:
         report["segments"] = segment_scores(ann, ann_has_ds, segments)
     text = render_tables(report)

@@ -67,7 +67,7 @@ TRAIN_DEFAULTS = {
 MODEL_DEFAULTS = {
     "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "video_init": None,
     "freeze_video": False, "wan_dir": None, "tau_sampling": "uniform", "grad_checkpointing": False,
-    "attn_impl": "split",
+    "attn_impl": "split", "arch": None,
 }
 
 
@@ -95,11 +95,14 @@ def build_model_config(recipe: dict, text_dim: int | None = None, device_type: s
     m, t = model_config(recipe), train_config(recipe)
     video_init = m["video_init"] or ("wan" if m["wan_dir"] else "scratch")
     bf16 = (device_type == "cuda") if t["bf16"] is None else bool(t["bf16"])
-    cfg = get_wvm_config(m["preset"], head=m["head"], lam=float(m["lam"]), prefix_p=float(m["prefix_p"]),
-                         prefix_keep_start=bool(m["prefix_keep_start"]),
-                         video_init=video_init, freeze_video=bool(m["freeze_video"]),
-                         tau_sampling=m["tau_sampling"], grad_checkpointing=bool(m["grad_checkpointing"]),
-                         attn_impl=m["attn_impl"], bf16=bf16)
+    try:
+        cfg = get_wvm_config(m["preset"], m["arch"], head=m["head"], lam=float(m["lam"]), prefix_p=float(m["prefix_p"]),
+                             prefix_keep_start=bool(m["prefix_keep_start"]),
+                             video_init=video_init, freeze_video=bool(m["freeze_video"]),
+                             tau_sampling=m["tau_sampling"], grad_checkpointing=bool(m["grad_checkpointing"]),
+                             attn_impl=m["attn_impl"], bf16=bf16)
+    except (KeyError, TypeError) as e:
+        raise StageError(f"model: {e}") from None
     if text_dim is not None and cfg.video.text_dim != text_dim:
         raise StageError(f"model {m['preset']}: text_dim {cfg.video.text_dim} != text encoder width {text_dim}")
     return cfg
@@ -313,34 +316,55 @@ def train_out_dir(recipe: dict) -> Path:
     return Path(recipe["output"]) / "train"
 
 
-def _encode_dir(recipe: dict) -> Path:
-    t = recipe.get("train") or {}
-    return Path(t["encode_dir"]) if t.get("encode_dir") else Path(recipe["output"]) / "encode"
+def _encode_dirs(recipe: dict) -> list[Path]:
+    """``train.encode_dir``: one encode folder or a list of them (ingest runs of other corpora,
+    encoded with the same VAE and text encoder); default <output>/encode."""
+    d = (recipe.get("train") or {}).get("encode_dir")
+    if not d:
+        return [Path(recipe["output"]) / "encode"]
+    return [Path(x) for x in ([d] if isinstance(d, (str, Path)) else d)]
 
 
 def train_config_hash(recipe: dict) -> str:
     t = {k: v for k, v in train_config(recipe).items()
          if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "val_every",
                       "val_episodes", "val_max_episodes", "use_gpu")}
-    enc = _encode_dir(recipe)
-    man = enc / "_manifest.json"
+    hashes = []
+    for enc in _encode_dirs(recipe):
+        man = enc / "_manifest.json"
+        hashes.append(json.loads(man.read_text()).get("config_hash") if man.exists() else None)
     blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
-            "encode_config_hash": json.loads(man.read_text()).get("config_hash") if man.exists() else None}
+            "encode_config_hash": hashes[0] if len(hashes) == 1 else hashes}
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _copy_encoders(enc_dir: Path, out: Path) -> dict:
-    """Copy the encoders (configs, small weights) and text table next to the checkpoints."""
-    from ..textstore import file_sha256
+def _copy_encoders(enc_dirs: list[Path], out: Path) -> dict:
+    """Copy the encoders (configs, small weights) and text table next to the checkpoints;
+    several encode folders must share the VAE and text encoder, and their tables are merged."""
+    from ..textstore import file_sha256, read_table, write_table
 
+    first = enc_dirs[0]
+    for e in enc_dirs[1:]:
+        for sub, what in (("vae", "VAE"), ("text/encoder", "text encoder")):
+            a, b = (json.loads((d / sub / "config.json").read_text()) for d in (first, e))
+            if (a["weights_sha256"], a.get("vae_mode")) != (b["weights_sha256"], b.get("vae_mode")):
+                raise StageError(f"{e} was encoded with another {what} than {first}: latents of both "
+                                 f"cannot train one model")
     dst = out / "encoders"
     if not (dst / "vae" / "config.json").exists():
         with atomic.atomic_path(dst) as tmp:
-            shutil.copytree(enc_dir / "vae", tmp / "vae")
-            shutil.copytree(enc_dir / "text" / "encoder", tmp / "text_encoder")
-            (tmp / "text").mkdir()
-            shutil.copy2(enc_dir / "text" / "table.safetensors", tmp / "text" / "table.safetensors")
-            shutil.copy2(enc_dir / "text" / "tasks.json", tmp / "text" / "tasks.json")
+            shutil.copytree(first / "vae", tmp / "vae")
+            shutil.copytree(first / "text" / "encoder", tmp / "text_encoder")
+            if len(enc_dirs) == 1:
+                (tmp / "text").mkdir()
+                shutil.copy2(first / "text" / "table.safetensors", tmp / "text" / "table.safetensors")
+                shutil.copy2(first / "text" / "tasks.json", tmp / "text" / "tasks.json")
+            else:  # same encoder, so a task_key names the same embedding in every table
+                emb, tasks = {}, {}
+                for e in enc_dirs:
+                    emb.update(read_table(e / "text"))
+                    tasks.update(json.loads((e / "text" / "tasks.json").read_text()))
+                write_table(tmp / "text", emb, tasks)
     vae = json.loads((dst / "vae" / "config.json").read_text())
     txt = json.loads((dst / "text_encoder" / "config.json").read_text())
     # "vae" / "text_encoder": specs in the form curate score's loaders take (preset + weights path)
@@ -348,7 +372,8 @@ def _copy_encoders(enc_dir: Path, out: Path) -> dict:
     text_spec = {"preset": txt["preset"], "seed": txt["text_config"].get("seed", 0)}
     if txt["weights"] == "external":
         text_spec["path"] = txt["weights_path"]
-    return {"encode_dir": str(enc_dir.resolve()), "encoders_dir": "encoders",
+    enc = [str(e.resolve()) for e in enc_dirs]
+    return {"encode_dir": enc[0] if len(enc) == 1 else enc, "encoders_dir": "encoders",
             "vae": {"preset": vae["preset"], "path": vae_w, "dir": str((dst / "vae").resolve())},
             "vae_sha256": vae["weights_sha256"], "vae_mode": vae["vae_mode"],
             "text_encoder": {**text_spec, "dir": str((dst / "text_encoder").resolve())},
@@ -375,7 +400,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
     out = Path(out_dir) if out_dir else train_out_dir(recipe)
-    enc_dir = _encode_dir(recipe)
+    enc_dirs = _encode_dirs(recipe)
     seed = int(recipe.get("seed", 0))
     chash = train_config_hash(recipe)
     if t_cfg["threads"]:
@@ -388,8 +413,9 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     sharded = dist is not None and t_cfg["strategy"] == "fsdp"
     use_gpu = torch.cuda.is_available() if t_cfg["use_gpu"] is None else bool(t_cfg["use_gpu"])
     device = torch.device("cuda", torch.cuda.current_device()) if use_gpu else torch.device("cpu")
-    if not (enc_dir / "shards" / "index.json").exists():
-        raise StageError(f"{enc_dir}: no encoded shards; run `curate ingest` (with encoding) first")
+    for enc_dir in enc_dirs:
+        if not (enc_dir / "shards" / "index.json").exists():
+            raise StageError(f"{enc_dir}: no encoded shards; run `curate ingest` (with encoding) first")
 
     # --- output folder, resume
     man_path = out / "_manifest.json"
@@ -405,11 +431,11 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
             if old.get("config_hash") != chash:
                 raise StageError(f"{out} holds training output of another configuration (config hash "
                                  f"{old.get('config_hash')} != {chash}); pass --overwrite or choose another output")
-        meta = _copy_encoders(enc_dir, out)
+        meta = _copy_encoders(enc_dirs, out)
     if dist is not None:
         dist.barrier()
         if rank != 0:
-            meta = _copy_encoders(enc_dir, out)
+            meta = _copy_encoders(enc_dirs, out)
 
     table = read_table(out / "encoders" / "text")
     text_dim = next(iter(table.values())).shape[-1]
@@ -470,8 +496,8 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         full.load_state_dict(msd)
         return full
 
-    stream = ShardStream(shard_paths(enc_dir), seed, int(t_cfg["shuffle_buffer"]), rank, world,
-                         epoch_size=sum(int(s["samples"]) for s in read_index(enc_dir)) or None)
+    stream = ShardStream([p for e in enc_dirs for p in shard_paths(e)], seed, int(t_cfg["shuffle_buffer"]), rank,
+                         world, epoch_size=sum(int(s["samples"]) for e in enc_dirs for s in read_index(e)) or None)
     it = stream.iterate(epoch, pos)
     B, accum, total = int(t_cfg["batch_size"]), int(t_cfg["grad_accum"]), int(t_cfg["steps"])
     text_len = cfg.video.text_len

@@ -5,6 +5,8 @@
   ground truth over t in [m, n] (the falling window): +1 tracks the drop, -1 is inverted.
 * Expert-VOC: Spearman rank correlation between predictions and frame order on an expert
   trajectory.
+* Paired comparison of two methods on the same trajectories: the mean of the per-trajectory
+  differences with a percentile-bootstrap 95 % interval (:func:`paired_difference`).
 
 A VOC is **undefined** (NaN here, ``None`` in JSON) when either side is constant over the
 window (or it has < 2 frames); undefined scores are counted and reported, never averaged in
@@ -24,6 +26,7 @@ from .labels import gt_curve
 
 METRICS = ("hesitation_rmse", "retry_voc", "expert_voc")
 METRIC_OF_TYPE = {"hesitation": "hesitation_rmse", "retry": "retry_voc", "expert": "expert_voc"}
+LOWER_IS_BETTER = {"hesitation_rmse"}
 METRIC_LABEL = {"hesitation_rmse": "Hesitation-RMSE ↓", "retry_voc": "Retry-VOC ↑", "expert_voc": "Expert-VOC ↑"}
 
 
@@ -130,6 +133,26 @@ def summarize(values: Iterable[float]) -> dict:
     arr = np.asarray(list(values), np.float64)
     ok = arr[np.isfinite(arr)]
     return {"mean": float(ok.mean()) if len(ok) else None, "n": int(len(ok)), "undefined": int(len(arr) - len(ok))}
+
+
+def paired_difference(a: Sequence[float], b: Sequence[float], lower_is_better: bool = False,
+                      n_boot: int = 10000, seed: int = 0, level: float = 0.95) -> dict:
+    """Mean of a_i - b_i over the pairs where both are defined, with a percentile-bootstrap
+    interval (trajectories resampled with replacement; fixed seed) and how many pairs ``a``
+    wins (lower or higher is better by ``lower_is_better``; ties count for neither)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"length mismatch: {a.shape} vs {b.shape}")
+    d = (a - b)[np.isfinite(a) & np.isfinite(b)]
+    n = len(d)
+    if n == 0:
+        return {"mean": None, "lo": None, "hi": None, "n": 0, "wins": 0}
+    rng = np.random.default_rng(seed)
+    boot = d[rng.integers(0, n, size=(n_boot, n))].mean(axis=1)
+    q = (1 - level) / 2
+    lo, hi = np.quantile(boot, [q, 1 - q])
+    wins = int((d < 0).sum() if lower_is_better else (d > 0).sum())
+    return {"mean": float(d.mean()), "lo": float(lo), "hi": float(hi), "n": n, "wins": wins}
 
 
 def linear_baseline(T: int, frames=None) -> np.ndarray:

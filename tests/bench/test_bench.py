@@ -75,6 +75,15 @@ def test_model_values_coarse_grid_and_motion(synth, tmp_path):
     assert fr["used"] < fr["annotated"] and rep["frames"]["linear"]["used"] == fr["annotated"]
     assert "model: " in rep["table_md"] and f"{fr['used']}/{fr['annotated']}" in rep["table_md"]
     assert t["expert_voc"]["motion"]["synth12"]["mean"] > 0.9
+    # exact values beat linear on every hesitation trajectory: the paired difference is the
+    # mean gap, its interval below 0, and the table says so
+    p = rep["paired"]["hesitation_rmse"]["linear"]
+    n_hes = sum(1 for a in ann if a["type"] == "hesitation")
+    assert p["n"] == p["wins"] == n_hes
+    assert p["mean"] == pytest.approx(-t["hesitation_rmse"]["linear"]["synth12"]["mean"])
+    assert p["lo"] <= p["mean"] <= p["hi"] < 0
+    assert rep["paired"]["retry_voc"]["linear"]["mean"] == pytest.approx(2.0)
+    assert "paired over trajectories" in rep["table_md"] and f"{n_hes}/{n_hes}" in rep["table_md"]
 
 
 def test_constant_values_are_undefined(synth, tmp_path):

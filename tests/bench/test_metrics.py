@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from curate.value.labels import control_points, gt_curve
-from curate.value.metrics import (MissingDataError, expert_voc, hesitation_rmse, linear_baseline, rankdata,
-                                  retry_voc, score_trajectory, spearman, summarize)
+from curate.value.metrics import (MissingDataError, expert_voc, hesitation_rmse, linear_baseline,
+                                  paired_difference, rankdata, retry_voc, score_trajectory, spearman, summarize)
 
 
 def test_gt_expert_and_hesitation_plateau():
@@ -84,3 +84,23 @@ def test_coarse_frames_and_missing():
         retry_voc(np.zeros(10), 6, 9, 20)
     with pytest.raises(ValueError, match="outside"):
         expert_voc([0, 1], 5, frames=[0, 7])
+
+
+def test_paired_difference_interval_and_wins():
+    rng = np.random.default_rng(0)
+    b = rng.uniform(0.05, 0.15, 200)
+    a = b - 0.02 + rng.normal(0, 0.01, 200)          # a is better (lower) by 0.02 on average
+    d = paired_difference(a, b, lower_is_better=True)
+    assert d["n"] == 200 and d["lo"] < d["mean"] < d["hi"] < 0
+    assert d["mean"] == pytest.approx(float(np.mean(a - b)))
+    assert d["hi"] - d["lo"] == pytest.approx(2 * 1.96 * np.std(a - b) / np.sqrt(200), rel=0.15)
+    assert d["wins"] == int((a < b).sum()) > 180
+    assert paired_difference(a, b)["wins"] == 200 - d["wins"]       # higher is better: the other side
+    same = paired_difference(b, b)
+    assert same["mean"] == same["lo"] == same["hi"] == 0.0 and same["wins"] == 0
+    # undefined pairs (NaN on either side) are left out; none left: no interval
+    x = paired_difference([0.1, math.nan, 0.3], [0.2, 0.5, math.nan])
+    assert x["n"] == 1 and x["mean"] == pytest.approx(-0.1)
+    assert paired_difference([math.nan], [0.1])["mean"] is None
+    with pytest.raises(ValueError, match="length"):
+        paired_difference([0.1], [0.1, 0.2])

@@ -236,3 +236,27 @@ def test_small_presets_share_text_dim():
     d = get_text_config("text-tiny").d_model
     assert get_wvm_config("wvm-tiny").video.text_dim == d == get_wvm_config("wvm-small").video.text_dim
     assert get_wvm_config("wvm-5b").video.text_dim == get_text_config("umt5-xxl").d_model == 4096
+
+
+def test_arch_overrides_resize_the_preset(tmp_path):
+    from curate.models.checkpoint import load_wvm, save_wvm
+
+    cfg = get_wvm_config("wvm-tiny", {"value_dim": 48, "video": {"patch_size": [1, 1, 1], "dim": 64}}, lam=0.0)
+    base = get_wvm_config("wvm-tiny")
+    assert (cfg.value_dim, cfg.video.dim, cfg.video.patch_size, cfg.lam) == (48, 64, (1, 1, 1), 0.0)
+    assert cfg.video.ffn_dim == base.video.ffn_dim and cfg.value_ffn_dim == base.value_ffn_dim
+    torch.manual_seed(0)
+    m = WVM(cfg).eval()
+    assert m.video.patch_embedding.weight.shape == (64, 48, 1, 1, 1)
+    cur, fut, text, lens, value_in, t_value, t_fut = _inputs()
+    out = m(cur, text, lens, value_in, t_value, fut, t_fut)
+    assert out["cur_tokens"].shape == (2, 16, 64)            # 4x4 latent, one token per position
+    assert out["value"].shape == (2, 5, 1) and out["video"].shape == fut.shape
+    save_wvm(m, tmp_path / "ck")
+    m2 = load_wvm(tmp_path / "ck").eval()
+    assert m2.cfg == cfg
+    torch.testing.assert_close(m2(cur, text, lens, value_in, t_value)["value"], m(cur, text, lens, value_in, t_value)["value"])
+    with pytest.raises(KeyError, match="DiTConfig.*'depth'"):
+        get_wvm_config("wvm-tiny", {"video": {"depth": 3}})
+    with pytest.raises(KeyError, match="WVMConfig.*'width'"):
+        get_wvm_config("wvm-tiny", {"width": 3})

@@ -14,6 +14,7 @@ import torch
 import yaml
 
 from curate.shards import shard_paths
+from curate.stage import StageError
 from curate.stages.train import ShardStream, lr_at, read_log, run_train, run_training
 from tests.encode._data import encode_tiny, make_tiny_ingest
 
@@ -128,6 +129,12 @@ def test_ablation_switches(encoded, tmp_path):
         assert torch.equal(a, b), k
     assert not all(torch.equal(a, b) for a, b in zip(init.value.state_dict().values(),
                                                      trained.value.state_dict().values()))
+    # model.arch resizes the preset; a misspelt field is a clear recipe error
+    r["model"] = {**r["model"], "arch": {"video": {"dim": 64}}}
+    assert build_model_config(r, 64).video.dim == 64
+    r["model"]["arch"] = {"video": {"dims": 64}}
+    with pytest.raises(StageError, match="model.arch: unknown DiTConfig field"):
+        build_model_config(r, 64)
 
 
 def test_ray_train_two_workers(encoded, tmp_path, ray_local):
@@ -191,3 +198,42 @@ def test_checkpoint_scores_with_curate_score(encoded, tmp_path, ray_local):
     key = next(iter(res["curves"]))
     got = [v["value"] for v in vals if v["episode_key"] == key]
     assert np.allclose(got, res["curves"][key], atol=1e-5)
+
+
+def test_trains_on_several_encode_dirs(encoded, tmp_path):
+    """train.encode_dir may list several encode folders: their shards form one stream, their
+    text tables are merged; folders encoded with another VAE are refused."""
+    import shutil
+
+    from curate.textstore import read_table, write_table
+
+    root, _ = encoded
+    enc1, enc2 = root / "encode", tmp_path / "enc2"
+    shutil.copytree(enc1, enc2)
+    emb = read_table(enc2 / "text")
+    tasks = json.loads((enc2 / "text" / "tasks.json").read_text())
+    write_table(enc2 / "text", {**emb, "k_extra": next(iter(emb.values()))}, {**tasks, "k_extra": "another task"})
+    r = _recipe(encoded, tmp_path / "two", steps=2, checkpoint_every=2)
+    r["train"]["encode_dir"] = [str(enc1), str(enc2)]
+    run_training(r, quiet=True)
+    out = tmp_path / "two" / "train"
+    meta = json.loads((out / "final" / "curate.json").read_text())
+    assert meta["encode_dir"] == [str(enc1.resolve()), str(enc2.resolve())]
+    assert set(read_table(out / "encoders" / "text")) == set(emb) | {"k_extra"}
+    # the stream spans both folders: one epoch is the samples of both
+    from curate.shards import read_index
+
+    n1 = sum(int(s["samples"]) for s in read_index(enc1))
+    st = ShardStream(shard_paths(enc1) + shard_paths(enc2), 0, 4, epoch_size=2 * n1)
+    assert sum(1 for _ in st._epoch(0)) == 2 * n1
+    # the config hash names both folders' encodings
+    from curate.stages.train import train_config_hash
+
+    assert train_config_hash(r) != train_config_hash(_recipe(encoded, tmp_path / "two", steps=2, checkpoint_every=2))
+    enc3 = tmp_path / "enc3"
+    shutil.copytree(enc1, enc3)
+    cfg = json.loads((enc3 / "vae" / "config.json").read_text())
+    (enc3 / "vae" / "config.json").write_text(json.dumps({**cfg, "weights_sha256": "0" * 64}))
+    r["output"], r["train"]["encode_dir"] = str(tmp_path / "three"), [str(enc1), str(enc3)]
+    with pytest.raises(StageError, match="another VAE"):
+        run_training(r, quiet=True)
