@@ -8,7 +8,8 @@
 2. runs ``curate ingest`` (ingest + pre-encoding) and ``curate train`` in-process;
 3. scores every held-out episode with the scoring engine (``curate.value.inference``, via the
    training validation hook) and prints Hesitation-RMSE / Retry-VOC / Expert-VOC next to the
-   linear-in-time baseline, with wall times, as JSON (also ``<output>/train/quality.json``).
+   linear-in-time baseline and the paired WVM − linear difference per metric (bootstrap 95 %
+   CI over episodes), with wall times, as JSON (also ``<output>/train/quality.json``).
 """
 from __future__ import annotations
 
@@ -77,7 +78,14 @@ def main() -> None:
     res = run_validation(r, model, out, -1, episodes=eps, stride=a.stride)
     times["eval_s"] = round(time.time() - t0, 1)
     rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-    report = {"metrics": res["metrics"], "linear_baseline": res["linear_baseline"], "times": times,
+    from curate.value.metrics import LOWER_IS_BETTER, paired_difference
+
+    paired = {}
+    for met in res["metrics"]:
+        per = [p for p in res["per_episode"] if p["metric"] == met]
+        paired[met] = paired_difference([p["value"] for p in per], [p["linear"] for p in per], met in LOWER_IS_BETTER)
+    report = {"metrics": res["metrics"], "linear_baseline": res["linear_baseline"], "paired_vs_linear": paired,
+              "times": times,
               "train_steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
               "final_value_loss_avg_last100": sum(x["value_loss"] for x in rows[-100:]) / len(rows[-100:]),
               "windows": windows, "plot": str(out / "loss.png"),
