@@ -250,13 +250,13 @@ def main(argv=None) -> int:
         args.n_wvm_expert, args.wvm_steps = 4, 50
     import shlex
 
+    curation.CURATE = shlex.split(args.curate_cli)
     if args.summarise_only:   # rebuild results.{md,json,png} from runs.jsonl
         out = Path(args.out)
         old = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
         runs = [r for r in load_runs(out / "runs.jsonl") if r["task"] in args.tasks and r["variant"] in args.variants]
         meta = {k: v for k, v in old.items() if k not in ("value_source", "table", "runs")}
         if not meta.get("value_bench"):  # older results: run the bench once, then it is stored
-            curation.CURATE = shlex.split(args.curate_cli)
             meta["value_bench"] = {t: value_bench(t, out) for t in args.tasks}
         summarise(runs, args.tasks, args.variants, runs[0]["value_source"], out, meta)
         print((out / "results.md").read_text())
@@ -264,7 +264,6 @@ def main(argv=None) -> int:
 
     import torch
     torch.set_num_threads(1)
-    curation.CURATE = shlex.split(args.curate_cli)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()

@@ -33,8 +33,6 @@ def get_wvm_config(name: str, arch: dict | None = None, **overrides) -> WVMConfi
     cfg = WVM_PRESETS[name]()
     arch = dict(arch or {})
     video = dict(arch.pop("video", None) or {})
-    if "patch_size" in video:
-        video["patch_size"] = tuple(video["patch_size"])
     for obj, kw in ((cfg, arch), (cfg.video, video)):
         bad = sorted(set(kw) - set(obj.__dataclass_fields__))
         if bad:

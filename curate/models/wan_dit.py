@@ -38,6 +38,9 @@ class DiTConfig:
     eps: float = 1e-6
     theta: float = 10000.0
 
+    def __post_init__(self):
+        self.patch_size = tuple(self.patch_size)   # from JSON / YAML it arrives as a list
+
     @property
     def head_dim(self) -> int:
         return self.dim // self.num_heads

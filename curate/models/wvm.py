@@ -86,9 +86,7 @@ class WVMConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "WVMConfig":
         d = dict(d)
-        v = dict(d.pop("video"))
-        v["patch_size"] = tuple(v["patch_size"])
-        return cls(video=DiTConfig(**v), **d)
+        return cls(video=DiTConfig(**d.pop("video")), **d)
 
 
 @dataclass

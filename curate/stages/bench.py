@@ -303,16 +303,15 @@ def _plots(out: Path, ann: list[dict], curves: dict, methods: list[str], per_typ
 
 def _paired(per_rows: list[dict], baselines: list[str]) -> dict:
     """{metric: {baseline: paired_difference(model, baseline)}} over the scored trajectories."""
-    val = {(x["method"], x["dataset"], x["episode_index"]): x["value"] for x in per_rows}
+    val = {(x["method"], x["dataset"], x["episode_index"]): math.nan if x["value"] is None else x["value"]
+           for x in per_rows}
     out: dict = {}
     for met in METRICS:
         keys = [(x["dataset"], x["episode_index"]) for x in per_rows if x["method"] == MODEL and x["metric"] == met]
-        if not keys:
-            continue
-        nan = lambda v: math.nan if v is None else v
-        a = [nan(val[(MODEL, *k)]) for k in keys]
-        out[met] = {b: paired_difference(a, [nan(val[(b, *k)]) for k in keys], met in LOWER_IS_BETTER)
-                    for b in baselines}
+        if keys:
+            a = [val[(MODEL, *k)] for k in keys]
+            out[met] = {b: paired_difference(a, [val[(b, *k)] for k in keys], met in LOWER_IS_BETTER)
+                        for b in baselines}
     return out
 
 
