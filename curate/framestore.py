@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import tarfile
 from pathlib import Path
 from typing import Iterator
@@ -98,22 +99,68 @@ def decode_frames(frames_member: bytes, indices=None) -> np.ndarray:
     return np.stack(out) if out else np.zeros((0, 0, 0, 3), np.uint8)
 
 
-def iter_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
-    """Group a tar's members by key, in file order: {"__key__": key, ext: bytes, ...}."""
+def _ustar_members(data) -> list[tuple[str, int, int]] | None:
+    """(name, offset, size) of the regular files of a plain ustar archive in ``data``, or None
+    when it uses anything else (pax / GNU long-name headers, base-256 sizes): those go
+    through :mod:`tarfile`. Header checksums are verified, as tarfile does."""
+    out, off, n = [], 0, len(data)
+    while off + 512 <= n:
+        hdr = bytes(data[off:off + 512])
+        if hdr.count(0) == 512:            # end-of-archive blocks
+            return out
+        try:
+            size = int(hdr[124:136].rstrip(b"\0 ") or b"0", 8)
+            chk = int(hdr[148:156].rstrip(b"\0 "), 8)
+        except ValueError:
+            return None
+        if chk != sum(hdr[:148]) + 256 + sum(hdr[156:]):
+            raise tarfile.ReadError(f"bad tar header checksum at byte {off}")
+        kind = hdr[156:157]
+        if kind not in (b"0", b"\0", b"5"):
+            return None
+        name = hdr[:100].split(b"\0", 1)[0]
+        if hdr[257:262] == b"ustar" and hdr[345] != 0:
+            name = hdr[345:500].split(b"\0", 1)[0] + b"/" + name
+        if kind != b"5":
+            if off + 512 + size > n:
+                raise tarfile.ReadError(f"tar member {name!r} truncated")
+            out.append((name.decode("utf-8"), off + 512, size))
+        off += 512 + (size + 511) // 512 * 512
+    return out if off >= n else None
+
+
+def _group(members: Iterator[tuple[str, bytes]]) -> Iterator[dict[str, bytes]]:
     current: dict[str, bytes] | None = None
-    with tarfile.open(shard, "r") as tar:
-        for m in tar:
-            if not m.isfile():
-                continue
-            base = m.name.rsplit("/", 1)[-1]
-            key, ext = base.split(".", 1)
-            if current is None or current["__key__"] != key:
-                if current is not None:
-                    yield current
-                current = {"__key__": key}
-            current[ext] = tar.extractfile(m).read()
+    for name, data in members:
+        key, ext = name.rsplit("/", 1)[-1].split(".", 1)
+        if current is None or current["__key__"] != key:
+            if current is not None:
+                yield current
+            current = {"__key__": key}
+        current[ext] = data
     if current is not None:
         yield current
+
+
+def iter_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
+    """Group a tar's members by key, in file order: {"__key__": key, ext: bytes, ...}.
+
+    The shards curate writes are plain ustar; those are walked header by header over a
+    memory map (~3× faster than :mod:`tarfile`: training's data stream reads every shard
+    once per epoch).
+    """
+    import mmap
+
+    with open(shard, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise tarfile.ReadError(f"{shard}: empty file")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            members = _ustar_members(mm)
+            if members is not None:
+                yield from _group((name, mm[o:o + n]) for name, o, n in members)
+                return
+    with tarfile.open(shard, "r") as tar:
+        yield from _group((m.name, tar.extractfile(m).read()) for m in tar if m.isfile())
 
 
 def read_episode(frames_dir: str | Path, shard: str, episode_key: str) -> tuple[dict, np.ndarray]:

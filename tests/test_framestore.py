@@ -42,3 +42,50 @@ def test_catalog_and_sample_match_their_schemas(tmp_path):
     out = make_ingested(tmp_path, [{"frames": np.zeros((3, 16, 16, 3), np.uint8), "task": "t"}])
     sample = next(iter_samples(next((out / "frames").glob("*.tar"))))
     jsonschema.validate(json.loads(sample["json"]), schema("framestore.schema.json"))
+
+
+def _tar(path, members, fmt):
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w", format=fmt) as tar:
+        for name, data in members:
+            ti = tarfile.TarInfo(name)
+            ti.size = len(data)
+            tar.addfile(ti, io.BytesIO(data))
+
+
+def test_iter_samples_reads_ustar_directly_and_other_tars_through_tarfile(tmp_path):
+    import tarfile
+
+    import pytest
+
+    from curate.framestore import _ustar_members
+
+    long_dir = "d" * 120  # > 100 chars: ustar puts it in the prefix field
+    members = [("a.json", b"{}"), ("a.latents.safetensors", b"x" * 700), (f"{long_dir}/b.json", b"1"),
+               ("b.txt", b""), ("c.json", b"2" * 512)]
+    want = [{"__key__": "a", "json": b"{}", "latents.safetensors": b"x" * 700},
+            {"__key__": "b", "json": b"1", "txt": b""}, {"__key__": "c", "json": b"2" * 512}]
+    for fmt in (tarfile.USTAR_FORMAT, tarfile.GNU_FORMAT, tarfile.PAX_FORMAT):
+        p = tmp_path / f"{fmt}.tar"
+        _tar(p, members, fmt)
+        assert list(iter_samples(p)) == want, fmt
+        if fmt == tarfile.USTAR_FORMAT:  # GNU and pax store the long name in an extra member
+            assert _ustar_members(p.read_bytes()) is not None, fmt  # the direct path, not the fallback
+    # a pax header (non-ASCII name) and a GNU long name take the tarfile path, same result
+    for fmt in (tarfile.PAX_FORMAT, tarfile.GNU_FORMAT):
+        p = tmp_path / f"long{fmt}.tar"
+        _tar(p, [("x" * 150 + ".json", b"{}"), ("é.json", b"1")], fmt)
+        assert [s["__key__"] for s in iter_samples(p)] == ["x" * 150, "é"]
+    # a corrupted header is an error, not silently skipped data
+    p = tmp_path / "bad.tar"
+    _tar(p, members, tarfile.USTAR_FORMAT)
+    raw = bytearray(p.read_bytes())
+    raw[124] ^= 1  # a size digit
+    p.write_bytes(bytes(raw))
+    with pytest.raises(tarfile.ReadError, match="checksum"):
+        list(iter_samples(p))
+    (tmp_path / "empty.tar").write_bytes(b"")
+    with pytest.raises(tarfile.ReadError):
+        list(iter_samples(tmp_path / "empty.tar"))

@@ -71,6 +71,7 @@ class WVMConfig:
     lam: float = 1.0              # video loss weight (0 disables the video loss)
     prefix_p: float = 0.5         # prefix randomization probability
     prefix_keep_start: bool = False  # never randomize a prefix before the episode start (exactly 0 at inference too)
+    prefix_noise: float = 0.0     # std of Gaussian noise on the kept prefixes (inference chains noisy estimates); not in the paper
     tau_sampling: str = "uniform"
     attn_impl: str = "split"      # 'split' | 'joint'
     grad_checkpointing: bool = False
@@ -326,20 +327,20 @@ class WVM(nn.Module):
         dev, B, H = cur.device, cur.shape[0], cfg.h
         assert values.shape == (B, H + 1), values.shape
         prefix, chunk = values[:, 0], values[:, 1:]
+        at_start = (batch["prefix_exact"].to(dev) if cfg.prefix_keep_start and "prefix_exact" in batch
+                    else torch.zeros(B, dtype=torch.bool, device=dev))
+        swap = torch.zeros_like(at_start)
         if p > 0:
-            swap = torch.rand(B, device=dev, generator=generator) < p
-            if cfg.prefix_keep_start and "prefix_exact" in batch:
-                swap &= ~batch["prefix_exact"].to(dev)
+            swap = (torch.rand(B, device=dev, generator=generator) < p) & ~at_start
             prefix = torch.where(swap, torch.rand(B, device=dev, generator=generator), prefix)
         zeros = torch.zeros(B, 1, device=dev)
         if cfg.head == "flow":
             tau_v = sample_tau(B, cfg.tau_sampling, dev, generator)[:, None]
             eps_v = torch.randn(B, H, device=dev, generator=generator)
             y_tau = tau_v * chunk + (1 - tau_v) * eps_v
-            value_in = torch.cat([prefix[:, None], y_tau], 1)
             t_value = torch.cat([zeros, ((1 - tau_v) * 1000).expand(B, H)], 1)
         else:
-            value_in = torch.cat([prefix[:, None], torch.zeros(B, H, device=dev)], 1)
+            y_tau = torch.zeros(B, H, device=dev)
             t_value = torch.cat([zeros, torch.full((B, H), 1000.0, device=dev)], 1)
         fut_in = t_fut = None
         video_on = lam > 0 and not cfg.freeze_video   # frozen: nothing to learn from L_video
@@ -349,6 +350,10 @@ class WVM(nn.Module):
             tf = tau_f.view(B, 1, 1, 1, 1)
             fut_in = tf * fut.float() + (1 - tf) * eps_f
             t_fut = (1 - tau_f) * 1000
+        if cfg.prefix_noise > 0:  # drawn last: the other draws stay those of prefix_noise = 0
+            noise = torch.randn(B, device=dev, generator=generator) * cfg.prefix_noise
+            prefix = torch.where(at_start | swap, prefix, prefix + noise)
+        value_in = torch.cat([prefix[:, None], y_tau], 1)
         out = self(cur, batch["text"], batch.get("text_lens"), value_in, t_value, fut_in, t_fut)
         pred = out["value"][:, 1:]                       # loss on the H chunk tokens only
         if cfg.head == "flow":

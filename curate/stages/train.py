@@ -18,6 +18,10 @@ Optimisation (paper Appendix A): AdamW β (0.9, 0.95), weight decay 0, peak lr
 ``train.lr`` (1e-4), linear warm-up ``train.warmup_steps`` (500), cosine to
 ``train.min_lr_ratio`` (0.1) × peak at ``train.steps``, grad-norm clip 1.0, bf16 autocast
 on GPU, gradient accumulation: global batch = ``batch_size × grad_accum × workers``.
+AdamW runs its ``foreach`` update on CPU too (the same numbers as torch's per-tensor CPU
+default, fewer ops). ``train.compile`` compiles the model in place (``model.compile()``:
+the state-dict keys, hence checkpoints, are unchanged); worth it where a step is mostly
+per-op overhead (the small CPU configs: ~1.4× steps/s after a one-off ~1–2 min compile).
 
 Determinism: the data order is a function of (seed, epoch) (shard order and a shuffle
 buffer, both seeded), the flow-matching noise of step s on rank r comes from a generator
@@ -62,10 +66,11 @@ TRAIN_DEFAULTS = {
     "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
     "workers": 1, "cpus_per_worker": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
     "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
-    "strategy": "ddp",
+    "strategy": "ddp", "compile": False,
 }
 MODEL_DEFAULTS = {
-    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "video_init": None,
+    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "prefix_noise": 0.0,
+    "video_init": None,
     "freeze_video": False, "wan_dir": None, "tau_sampling": "uniform", "grad_checkpointing": False,
     "attn_impl": "split", "arch": None,
 }
@@ -97,7 +102,7 @@ def build_model_config(recipe: dict, text_dim: int | None = None, device_type: s
     bf16 = (device_type == "cuda") if t["bf16"] is None else bool(t["bf16"])
     try:
         cfg = get_wvm_config(m["preset"], m["arch"], head=m["head"], lam=float(m["lam"]), prefix_p=float(m["prefix_p"]),
-                             prefix_keep_start=bool(m["prefix_keep_start"]),
+                             prefix_keep_start=bool(m["prefix_keep_start"]), prefix_noise=float(m["prefix_noise"]),
                              video_init=video_init, freeze_video=bool(m["freeze_video"]),
                              tau_sampling=m["tau_sampling"], grad_checkpointing=bool(m["grad_checkpointing"]),
                              attn_impl=m["attn_impl"], bf16=bf16)
@@ -327,7 +332,7 @@ def _encode_dirs(recipe: dict) -> list[Path]:
 
 def train_config_hash(recipe: dict) -> str:
     t = {k: v for k, v in train_config(recipe).items()
-         if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "val_every",
+         if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "compile", "val_every",
                       "val_episodes", "val_max_episodes", "use_gpu")}
     hashes = []
     for enc in _encode_dirs(recipe):
@@ -474,11 +479,15 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         fsdp.shard(model, world, device.type)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
-                            weight_decay=float(t_cfg["weight_decay"]))
+                            weight_decay=float(t_cfg["weight_decay"]), foreach=None if sharded else True)
     if opt_sd is not None and sharded:
         fsdp.load_optimizer(model, opt, opt_sd)
     elif opt_sd is not None:
         opt.load_state_dict(opt_sd)
+    if t_cfg["compile"]:
+        if sharded:
+            raise StageError("train.compile is not supported with train.strategy: fsdp")
+        model.compile()  # in place: the state-dict keys stay the model's
 
     def gathered(with_opt: bool = True):
         """(model state dict, optimizer state dict) to save: (None = the model's own, …)

@@ -260,3 +260,17 @@ def test_arch_overrides_resize_the_preset(tmp_path):
         get_wvm_config("wvm-tiny", {"video": {"depth": 3}})
     with pytest.raises(KeyError, match="WVMConfig.*'width'"):
         get_wvm_config("wvm-tiny", {"width": 3})
+
+
+def test_prefix_noise_perturbs_only_kept_prefixes():
+    """prefix_noise adds N(0, s²) to the prefixes left as they are: not to the randomized ones
+    (p = 1) nor, under prefix_keep_start, to the exact ones at the episode start."""
+    cur, fut, text, lens, *_ = _inputs()
+    batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5, generator=torch.Generator().manual_seed(3)), text=text,
+                 text_lens=lens, prefix_exact=torch.tensor([False, False]))
+    loss = lambda m, p: m.training_loss(batch, generator=torch.Generator().manual_seed(0), prefix_p=p)["loss"]
+    noisy, plain = _model(prefix_noise=0.2, prefix_keep_start=True).eval(), _model(prefix_keep_start=True).eval()
+    assert not torch.allclose(loss(noisy, 0.0), loss(plain, 0.0))
+    assert torch.allclose(loss(noisy, 1.0), loss(plain, 1.0))
+    batch["prefix_exact"] = torch.tensor([True, True])
+    assert torch.allclose(loss(noisy, 0.0), loss(plain, 0.0))

@@ -237,3 +237,19 @@ def test_trains_on_several_encode_dirs(encoded, tmp_path):
     r["output"], r["train"]["encode_dir"] = str(tmp_path / "three"), [str(enc1), str(enc3)]
     with pytest.raises(StageError, match="another VAE"):
         run_training(r, quiet=True)
+
+
+def test_compiled_training_matches_eager(encoded, tmp_path):
+    """train.compile: the same losses as eager (up to float rounding); the checkpoint keeps
+    the model's own key names and loads back."""
+    from curate.models.checkpoint import load_wvm
+
+    logs = {}
+    for c in (False, True):
+        run_training(_recipe(encoded, tmp_path / str(c), steps=4, checkpoint_every=0, compile=c), quiet=True)
+        logs[c] = read_log(tmp_path / str(c) / "train" / "log.jsonl")
+    for k in ("loss", "grad_norm"):
+        assert np.allclose([x[k] for x in logs[True]], [x[k] for x in logs[False]], rtol=1e-4), k
+    a, b = (load_wvm(tmp_path / str(c) / "train" / "final").state_dict() for c in (False, True))
+    assert a.keys() == b.keys()
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
