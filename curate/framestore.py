@@ -146,7 +146,7 @@ def iter_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
     """Group a tar's members by key, in file order: {"__key__": key, ext: bytes, ...}.
 
     The shards curate writes are plain ustar; those are walked header by header over a
-    memory map (~3× faster than :mod:`tarfile`: training's data stream reads every shard
+    memory map (3–5× faster than :mod:`tarfile`: training's data stream reads every shard
     once per epoch).
     """
     import mmap
