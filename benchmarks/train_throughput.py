@@ -15,14 +15,13 @@ reference in the same run.
 from __future__ import annotations
 
 import argparse
-import tarfile
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from curate.framestore import _group, iter_samples
+from curate.framestore import iter_samples, tarfile_samples
 from curate.models.configs import get_wvm_config
 from curate.models.wvm import WVM
 from curate.shards import BoundedShardWriter, encode_sample, sample_key
@@ -40,11 +39,6 @@ def write_shards(d: Path, n: int, seed: int = 0) -> list[Path]:
             w.add(sample_key(meta["episode_key"], t, "rising"),
                   encode_sample(torch.randn(48, 1, 4, 4, generator=g), torch.randn(48, 1, 4, 4, generator=g), meta))
     return [d / s["shard"] for s in w.done]
-
-
-def read_tarfile(shard: Path):
-    with tarfile.open(shard) as tar:
-        return list(_group((m.name, tar.extractfile(m).read()) for m in tar if m.isfile()))
 
 
 def time_reader(shards: list[Path], fn, reps: int = 3) -> float:
@@ -107,7 +101,7 @@ def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         shards = write_shards(Path(tmp), a.samples)
-        ref, fast = time_reader(shards, read_tarfile), time_reader(shards, iter_samples)
+        ref, fast = time_reader(shards, tarfile_samples), time_reader(shards, iter_samples)
         print(f"shard reading: tarfile {ref:.1f} us/sample, curate {fast:.1f} us/sample -> {ref / fast:.2f}x")
         trainers = {"loop": Trainer(a.preset, shards, False, False), "foreach": Trainer(a.preset, shards, True, False)}
         if a.compile:

@@ -105,7 +105,7 @@ def _ustar_members(data) -> list[tuple[str, int, int]] | None:
     through :mod:`tarfile`. Header checksums are verified, as tarfile does."""
     out, off, n = [], 0, len(data)
     while off + 512 <= n:
-        hdr = bytes(data[off:off + 512])
+        hdr = data[off:off + 512]  # bytes (mmap and bytes slices both are)
         if hdr.count(0) == 512:            # end-of-archive blocks
             return out
         try:
@@ -159,6 +159,11 @@ def iter_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
             if members is not None:
                 yield from _group((name, mm[o:o + n]) for name, o, n in members)
                 return
+    yield from tarfile_samples(shard)
+
+
+def tarfile_samples(shard: str | Path) -> Iterator[dict[str, bytes]]:
+    """:func:`iter_samples` through :mod:`tarfile` (any tar format; the reference reader)."""
     with tarfile.open(shard, "r") as tar:
         yield from _group((m.name, tar.extractfile(m).read()) for m in tar if m.isfile())
 

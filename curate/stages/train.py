@@ -21,7 +21,8 @@ on GPU, gradient accumulation: global batch = ``batch_size × grad_accum × work
 AdamW runs its ``foreach`` update on CPU too (the same numbers as torch's per-tensor CPU
 default, fewer ops). ``train.compile`` compiles the model in place (``model.compile()``:
 the state-dict keys, hence checkpoints, are unchanged); worth it where a step is mostly
-per-op overhead (the small CPU configs: ~1.4× steps/s after a one-off ~1–2 min compile).
+per-op overhead (the small CPU configs: up to ~1.4× steps/s on this 2-core box, noisy, after a
+one-off ~1–2 min compile).
 
 Determinism: the data order is a function of (seed, epoch) (shard order and a shuffle
 buffer, both seeded), the flow-matching noise of step s on rank r comes from a generator
