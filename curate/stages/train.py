@@ -23,6 +23,9 @@ default, fewer ops). ``train.compile`` compiles the model in place (``model.comp
 the state-dict keys, hence checkpoints, are unchanged); worth it where a step is mostly
 per-op overhead (the small CPU configs: up to ~1.4× steps/s on this 2-core box, noisy, after a
 one-off ~1–2 min compile).
+``train.ema_decay`` (default 0 = off) keeps an exponential moving average of the weights
+(:mod:`curate.stages.ema`); ``final/`` and validation then use the average, the checkpoints
+keep the trained weights plus ``ema.safetensors``.
 
 Determinism: the data order is a function of (seed, epoch) (shard order and a shuffle
 buffer, both seeded), the flow-matching noise of step s on rank r comes from a generator
@@ -67,7 +70,7 @@ TRAIN_DEFAULTS = {
     "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
     "workers": 1, "cpus_per_worker": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
     "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
-    "strategy": "ddp", "compile": False,
+    "strategy": "ddp", "compile": False, "ema_decay": 0.0,
 }
 MODEL_DEFAULTS = {
     "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "prefix_noise": 0.0,
@@ -224,8 +227,9 @@ def _optimizer_state(tensors: dict, scalars: dict) -> dict:
 
 
 def save_checkpoint(out: Path, model, opt_sd: dict, trainer_state: dict, keep: int, curate_meta: dict,
-                    model_sd: dict | None = None) -> Path:
-    """``opt_sd``: index-keyed optimizer state; ``model_sd`` replaces ``model.state_dict()``."""
+                    model_sd: dict | None = None, ema: dict | None = None) -> Path:
+    """``opt_sd``: index-keyed optimizer state; ``model_sd`` replaces ``model.state_dict()``;
+    ``ema``: the EMA shadow weights by parameter name (``ema.safetensors``)."""
     import torch
     from safetensors.torch import save_file
 
@@ -241,6 +245,8 @@ def save_checkpoint(out: Path, model, opt_sd: dict, trainer_state: dict, keep: i
         if torch.cuda.is_available():
             rng["torch_cuda"] = torch.cuda.get_rng_state()
         save_file(rng, str(tmp / "rng.safetensors"))
+        if ema is not None:
+            save_file(ema, str(tmp / "ema.safetensors"))
         (tmp / "trainer.json").write_text(json.dumps({**trainer_state, "optimizer": sc}, indent=2, default=float))
         (tmp / "curate.json").write_text(json.dumps(curate_meta, indent=2))
     atomic.write_json(out / "latest.json", {"step": trainer_state["step"], "path": f"checkpoints/{final.name}"})
@@ -485,6 +491,15 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         fsdp.load_optimizer(model, opt, opt_sd)
     elif opt_sd is not None:
         opt.load_state_dict(opt_sd)
+    ema = None
+    if float(t_cfg["ema_decay"]) > 0:
+        from .ema import WeightEMA
+
+        ema = WeightEMA([(n, p) for n, p in model.named_parameters() if p.requires_grad], float(t_cfg["ema_decay"]))
+        if ck is not None:
+            if not (ck / "ema.safetensors").exists():
+                raise StageError(f"{ck}: no ema.safetensors to resume train.ema_decay from")
+            ema.load(load_file(str(ck / "ema.safetensors")), int(st["ema_updates"]))
     if t_cfg["compile"]:
         if sharded:
             raise StageError("train.compile is not supported with train.strategy: fsdp")
@@ -496,6 +511,10 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
         if not sharded:
             return None, opt.state_dict() if with_opt else None
         return fsdp.full_state(model, opt if with_opt else None, rank)
+
+    def with_ema(msd, ema_sd):
+        """The state dict to ship (final model, validation): trained weights → their EMA."""
+        return msd if ema_sd is None else {**(model.state_dict() if msd is None else msd), **ema_sd}
 
     def unsharded(msd):
         if msd is None:
@@ -552,6 +571,8 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
                 gn = gn.full_tensor()
             opt.step()
             opt.zero_grad(set_to_none=True)
+            if ema is not None:
+                ema.update()
             step += 1
             if world > 1:  # rank 0 took the first of every `world` samples: the step ends world-1 later
                 epoch, pos = stream.advance(epoch, pos, world - 1)
@@ -576,13 +597,16 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
             do_val = bool(v_every and (step % v_every == 0 or step == total))
             if do_ck or do_val:
                 msd, osd = gathered(with_opt=do_ck)
+                ema_sd = ema.full() if ema is not None else None
                 if rank == 0 and do_ck:
                     state = {"step": step, "epoch": epoch, "pos": pos, "lr": lr, "config_hash": chash,
                              "world": world, "batch_size": B, "grad_accum": accum}
-                    save_checkpoint(out, model, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd)
+                    if ema is not None:
+                        state["ema_updates"] = ema.updates
+                    save_checkpoint(out, model, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd, ema_sd)
                 if rank == 0 and do_val:
-                    validate(recipe, unsharded(msd), out, step)
-                del msd, osd
+                    validate(recipe, unsharded(with_ema(msd, ema_sd)), out, step)
+                del msd, osd, ema_sd
                 if dist is not None:
                     dist.barrier()
     finally:
@@ -592,12 +616,15 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
             flog.close()
     summary = {"steps": step, "seconds": time.monotonic() - t0}
     msd, _ = gathered(with_opt=False)
+    ema_sd = ema.full() if ema is not None else None
     if rank == 0:
         from ..models.checkpoint import save_wvm
 
+        msd = with_ema(msd, ema_sd)
         with atomic.atomic_path(out / "final") as tmp:
             save_wvm(model, tmp, metadata=meta, state_dict=msd)
             (tmp / "curate.json").write_text(json.dumps({**meta, "step": step, "config_hash": chash,
+                                                         "ema_decay": float(t_cfg["ema_decay"]),
                                                          "encoders_dir": "../encoders"}, indent=2))
         plot = write_csv_and_plot(out)
         rows = read_log(out / "log.jsonl")

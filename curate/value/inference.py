@@ -7,7 +7,8 @@ Windows and chaining
 Windows are anchored at :func:`curate.value.windows.score_anchors` (stride ``s`` < h+1,
 default 1). The window at anchor ``t`` predicts the value chunk v[t-h+1 … t] from the
 clip's current latent, the task text and a *prefix value*: the current estimate of frame
-t-h (:meth:`OverlapAverager.prefix`, 0 at the start). Every frame's value is the average
+t-h (:meth:`OverlapAverager.prefix`, 0 at the start; :attr:`EpisodeInput.prefix` replaces it
+with given values, to measure what chaining costs). Every frame's value is the average
 of all window predictions that cover it. The prefix chains windows within an episode:
 window k+1 cannot start before window k is done.
 
@@ -121,6 +122,7 @@ class EpisodeInput:
     frames: np.ndarray       # uint8 [T, H, W, 3] at the scoring fps
     text: torch.Tensor       # [L, text_dim] true-length text embedding
     meta: Any = None         # carried through to the result
+    prefix: np.ndarray | None = None  # [T] teacher forcing (diagnostics): window t's prefix is prefix[t-h]
 
 
 @dataclass
@@ -252,7 +254,8 @@ class ScoringEngine:
     def _step(self, slots: list[_Slot]) -> None:
         S, h = self.cfg.samples, self.h
         anchors = [int(s.anchors[s.k]) for s in slots]
-        prefix = torch.tensor([s.avg.prefix(t) for s, t in zip(slots, anchors)], dtype=torch.float32)
+        prefix = torch.tensor([s.avg.prefix(t) if s.ep.prefix is None or t < h else float(s.ep.prefix[t - h])
+                               for s, t in zip(slots, anchors)], dtype=torch.float32)
         noise = torch.stack([window_noise(self.cfg.seed, s.ep.key, t, S, h) for s, t in zip(slots, anchors)])
         rows = [_cache_rows(s.cache, slice(s.k - s.block_start, s.k - s.block_start + 1)) for s in slots]
         if self.exact:

@@ -48,6 +48,30 @@ def test_reference_loop_equals_engine(mv, eps):
         assert got.n_windows == len(score_anchors(T)) and np.isfinite(got.values).all()
 
 
+def test_teacher_forced_prefix(mv, eps):
+    """EpisodeInput.prefix (diagnostics) replaces the chained estimate: window t gets prefix[t-h]
+    (0 before the first frame), the rest of the computation unchanged."""
+    from dataclasses import replace
+
+    from curate.models.text import pad_embeddings
+
+    m, vae = mv
+    ep = eps[2]
+    T = len(ep.frames)
+    forced = np.random.default_rng(3).uniform(0, 1, T)
+    avg = OverlapAverager(T)
+    for t in score_anchors(T):
+        cur = window_encoder()(vae, ep.frames, np.array([t]), 4)
+        text, lens = pad_embeddings([ep.text], m.cfg.video.text_len)
+        p = forced[t - 4] if t >= 4 else 0.0
+        y = predict_chunks(m, m.build_cache(cur, text, lens), torch.tensor([p], dtype=torch.float32),
+                           window_noise(0, ep.key, int(t), 1, 4)[None])
+        avg.add(int(t), y[0, 0].double().numpy())
+    got = _run(mv, [replace(ep, prefix=forced)], batch_size=1, block=1)[ep.key]
+    assert np.array_equal(got.values, avg.estimate())
+    assert not np.allclose(got.values, _run(mv, [ep], batch_size=1, block=1)[ep.key].values)
+
+
 def test_deterministic_and_seeded(mv, eps):
     a = _run(mv, eps, samples=3, steps=2)
     b = _run(mv, eps, samples=3, steps=2)

@@ -147,11 +147,12 @@ def test_ray_train_two_workers(encoded, tmp_path, ray_local):
 
 def test_fsdp_two_workers_match_ddp_and_resume(encoded, tmp_path, ray_local):
     """train.strategy fsdp (FSDP2 per MoT layer, + activation checkpointing) takes the same
-    steps as the all-reduce path, writes the same checkpoint format, and resumes from it."""
+    steps as the all-reduce path, writes the same checkpoint format (EMA of the sharded
+    weights included), and resumes from it."""
     from curate import atomic
     from curate.models.checkpoint import load_wvm
 
-    kw = dict(steps=4, checkpoint_every=2, workers=2)
+    kw = dict(steps=4, checkpoint_every=2, workers=2, ema_decay=0.5)
     run_train(_recipe(encoded, tmp_path / "ddp", **kw), quiet=True)
     r = _recipe(encoded, tmp_path / "fsdp", strategy="fsdp", **kw)
     r["model"] = {**r["model"], "grad_checkpointing": True}
@@ -170,6 +171,8 @@ def test_fsdp_two_workers_match_ddp_and_resume(encoded, tmp_path, ray_local):
     again = read_log(out / "log.jsonl")
     assert [x["step"] for x in again] == [1, 2, 3, 4]
     assert np.allclose([x["loss"] for x in again], [x["loss"] for x in fs], rtol=1e-5, atol=1e-7)
+    c = load_wvm(out / "final").state_dict()
+    assert all(torch.allclose(b[k], c[k], atol=1e-6) for k in b)
 
 
 def test_checkpoint_scores_with_curate_score(encoded, tmp_path, ray_local):
@@ -253,3 +256,44 @@ def test_compiled_training_matches_eager(encoded, tmp_path):
     a, b = (load_wvm(tmp_path / str(c) / "train" / "final").state_dict() for c in (False, True))
     assert a.keys() == b.keys()
     assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
+
+
+def test_ema_weights_follow_the_formula_ship_in_final_and_resume(encoded, tmp_path):
+    """train.ema_decay: final/ holds the EMA of the trained weights (recomputed here from the
+    per-step checkpoints, which keep the trained weights), and a run resumed from a mid-run
+    checkpoint ends with the same EMA."""
+    from safetensors.torch import load_file
+
+    from curate import atomic
+    from curate.models.checkpoint import build_wvm, load_wvm
+    from curate.stages.ema import ema_rate
+    from curate.stages.train import build_model_config
+
+    decay, steps = 0.3, 5
+    r = _recipe(encoded, tmp_path / "ema", steps=steps, checkpoint_every=1, keep_checkpoints=10, ema_decay=decay)
+    run_training(r, quiet=True)
+    out = tmp_path / "ema" / "train"
+    torch.manual_seed(0)
+    init = build_wvm(build_model_config(r, 64))
+    names = [n for n, p in init.named_parameters() if p.requires_grad]
+    ema = {n: init.state_dict()[n].clone() for n in names}
+    for s in range(1, steps + 1):
+        raw = load_file(str(out / "checkpoints" / f"step_{s:07d}" / "model.safetensors"))
+        w = 1 - ema_rate(decay, s - 1)
+        ema = {n: ema[n] + w * (raw[n] - ema[n]) for n in names}
+        saved = load_file(str(out / "checkpoints" / f"step_{s:07d}" / "ema.safetensors"))
+        assert saved.keys() == ema.keys() and all(torch.allclose(saved[n], ema[n], atol=1e-6) for n in names), s
+    final = load_wvm(out / "final").state_dict()
+    assert all(torch.allclose(final[n], ema[n], atol=1e-6) for n in names)
+    assert not all(torch.allclose(final[n], raw[n]) for n in names)  # the shipped weights are the average
+    assert json.loads((out / "final" / "curate.json").read_text())["ema_decay"] == decay
+    # resume from step 2: the same EMA at the end
+    atomic.write_json(out / "latest.json", {"step": 2, "path": "checkpoints/step_0000002"})
+    run_training(r, quiet=True)
+    again = load_wvm(out / "final").state_dict()
+    assert all(torch.allclose(again[n], final[n], atol=1e-6) for n in names)
+    # a checkpoint without its EMA state does not silently restart the average
+    (out / "checkpoints" / "step_0000002" / "ema.safetensors").unlink()
+    atomic.write_json(out / "latest.json", {"step": 2, "path": "checkpoints/step_0000002"})
+    with pytest.raises(StageError, match="no ema.safetensors"):
+        run_training(r, quiet=True)
