@@ -2,8 +2,9 @@
 # A tiny WVM trained on expert episodes only (rewinding supplies the plateaus and the
 # descents) scores a held-out mix of expert, hesitation and retry episodes.
 # model: shipped — the checkpoint in demo_model/ (made by `curate train` with
-#   recipes/demo_model.yaml on 2400 expert episodes; commands in demo_model/COMMANDS.md);
-# model: train (`curate demo --train`) — trained in the run on train_data with train: below.
+#   recipes/demo_model.yaml on 4800 expert episodes; commands in demo_model/COMMANDS.md);
+# model: train (`curate demo --train`) — trained in the run on train_data with model: and
+#   train: below (wvm-tiny as is: cheaper than the shipped, widened model).
 # `curate demo --out DIR` puts every path below under DIR (data in DIR/data/<source name>).
 output: out/demo
 seed: 0

@@ -6,7 +6,7 @@ score (the evaluation set) → bench (WVM vs the linear-in-time baseline) → fi
 the recipe is ``recipes/demo.yaml``.
 
 The WVM is, by default (``demo.model: shipped``), the checkpoint the project ships in
-``curate/assets/demo_model/``: made by ``curate train`` on 2400 expert episodes of the same
+``curate/assets/demo_model/``: made by ``curate train`` on 4800 expert episodes of the same
 generator (other seeds than the evaluation set), with the commands in its ``COMMANDS.md``.
 With ``--train`` (``demo.model: train``) the demo trains one in the run instead: synth +
 ingest + encode the expert set, then train on it (rewinding supplies plateaus and descents)

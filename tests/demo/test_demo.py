@@ -40,7 +40,7 @@ def test_demo_quick(tmp_path, ray_local):
 @pytest.mark.slow
 def test_demo_shipped_model(tmp_path, ray_local):
     """The README's first command: the shipped checkpoint scores the held-out set. Measured
-    (README): Hesitation-RMSE 0.084 vs linear 0.095, Retry-VOC +0.56 vs -1.00, Expert-VOC
+    (README): Hesitation-RMSE 0.071 vs linear 0.095, Retry-VOC +0.59 vs -1.00, Expert-VOC
     0.99; the WVM must beat the linear baseline on all but Expert-VOC (where linear is 1 by
     construction) and stay >= 0.95 there."""
     out = tmp_path / "demo"
