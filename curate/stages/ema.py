@@ -15,14 +15,11 @@ def ema_rate(decay: float, n: int) -> float:
 
 
 class WeightEMA:
-    def __init__(self, named_params: list[tuple[str, object]], decay: float, updates: int = 0):
-        import torch
-
-        self.decay, self.updates = float(decay), int(updates)
+    def __init__(self, named_params: list[tuple[str, object]], decay: float):
+        self.decay, self.updates = float(decay), 0
         self.names = [n for n, _ in named_params]
         self.params = [p for _, p in named_params]
-        with torch.no_grad():
-            self.shadow = [p.detach().float().clone() for p in self.params]
+        self.shadow = [p.detach().float().clone() for p in self.params]
         self._dtensor = any(type(p).__name__ == "DTensor" for p in self.params)
 
     def update(self) -> None:
