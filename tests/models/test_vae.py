@@ -75,3 +75,21 @@ def test_pth_roundtrip_strict(tmp_path):
     x = _clip(5, 32)
     with torch.no_grad():
         assert torch.equal(m.encode(x), m2.encode(x))
+
+
+def test_rms_norm_is_channel_l2_normalise():
+    """The VAE's RMS_norm (sum of squares + rsqrt, for speed) equals Wan's F.normalize form,
+    including an all-zero position (eps), for image and video tensors."""
+    import torch.nn.functional as F
+
+    from curate.models.wan_vae import RMS_norm
+
+    for images, shape in ((True, (2, 8, 5, 6)), (False, (2, 8, 3, 5, 6))):
+        n = RMS_norm(8, images=images)
+        with torch.no_grad():
+            n.gamma.normal_()
+        x = torch.randn(shape)
+        x[0, :, 0] = 0
+        ref = F.normalize(x, dim=1) * n.scale * n.gamma
+        torch.testing.assert_close(n(x), ref, atol=1e-6, rtol=1e-5)
+        assert n(x)[0, :, 0].abs().max() == 0
