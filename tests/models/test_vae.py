@@ -90,6 +90,6 @@ def test_rms_norm_is_channel_l2_normalise():
             n.gamma.normal_()
         x = torch.randn(shape)
         x[0, :, 0] = 0
-        ref = F.normalize(x, dim=1) * n.scale * n.gamma
-        torch.testing.assert_close(n(x), ref, atol=1e-6, rtol=1e-5)
-        assert n(x)[0, :, 0].abs().max() == 0
+        y = n(x)
+        torch.testing.assert_close(y, F.normalize(x, dim=1) * n.scale * n.gamma, atol=1e-6, rtol=1e-5)
+        assert y[0, :, 0].abs().max() == 0
