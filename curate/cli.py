@@ -10,6 +10,7 @@ errors.parquet), 130 / 143 stopped by Ctrl-C / SIGTERM (Ray shut down; rerun to 
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import re
 import signal
@@ -244,6 +245,46 @@ def load_recipe(recipe_path, overrides, *, out=None, sources=(), fps=None, resol
     if resolution:
         raw["resolution"] = list(resolution)
     return rcp.load(None, list(overrides), base=raw)
+
+
+def shown_default(key: str):
+    """click's ``show_default`` for the recipe key ``key`` (``section.name``): the schema's default as
+    text, or False where the schema has none (the help text then says what applies)."""
+    from .recipe import schema_default
+
+    d = schema_default(key)
+    if d is None:
+        return False
+    return json.dumps(d) if isinstance(d, (bool, list, dict)) else str(d)
+
+
+class SchemaOption(click.Option):
+    """An option whose default lives in the recipe schema: ``--help`` shows ``[default: <value>]``
+    (click would parenthesise a ``show_default`` string)."""
+
+    def __init__(self, *a, schema_key: str, **kw):
+        super().__init__(*a, **kw)
+        self.schema_default = shown_default(schema_key)
+        if not hasattr(click.Option, "get_help_extra") and self.schema_default is not False:
+            self.show_default = self.schema_default  # click < 8.2: shown as "(value)"
+
+    def get_help_extra(self, ctx):
+        extra = super().get_help_extra(ctx)
+        if self.schema_default is not False:
+            extra["default"] = self.schema_default
+        return extra
+
+
+def schema_option(*decls, key: str, **kw):
+    """An option for the recipe key ``key``: default None (not given: the recipe's value, else the
+    schema's default applies), the schema's default shown in ``--help``; the command passes a given
+    value on as the typed override ``(key, value)``."""
+    return click.option(*decls, cls=SchemaOption, schema_key=key, default=None, **kw)
+
+
+def typed_overrides(values: dict) -> list[tuple]:
+    """``{key.path: value}`` of the options given (None: not given) as typed recipe overrides."""
+    return [(k, v) for k, v in values.items() if v is not None]
 
 
 recipe_argument = click.argument("recipe", required=False, type=click.Path(exists=True, dir_okay=False))

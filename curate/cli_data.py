@@ -9,7 +9,8 @@ import sys
 
 import click
 
-from .cli import Globals, _run, command, finish, load_recipe, recipe_argument, run_options, set_option, start_ray
+from .cli import (Globals, _run, command, finish, load_recipe, recipe_argument, run_options, schema_option, set_option,
+                  start_ray, typed_overrides)
 from .stage import check_output
 
 
@@ -26,17 +27,22 @@ from .stage import check_output
               help="Pre-encode value windows + text into training shards after ingesting "
                    "(default: recipe encode.enabled, true, when model.vae_path names VAE weights; "
                    "--encode without them encodes with a random VAE, for tests).")
-@click.option("--vae-mode", type=click.Choice(["window", "episode"]), default=None,
-              help="VAE encoding: every window separately (paper) or one causal pass per episode.")
-@click.option("--window-stride", type=click.IntRange(1), default=None, help="Anchor stride (encode.window_stride).")
+@schema_option("--vae-mode", key="encode.vae_mode", type=click.Choice(["window", "episode"]),
+               help="VAE encoding: every window separately (paper) or one causal pass per episode.")
+@schema_option("--window-stride", key="encode.window_stride", type=click.IntRange(1),
+               help="Anchor stride (encode.window_stride).")
 @set_option
 def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mode, window_stride, overrides):
     """Catalog sources, resample to the target fps, store frames, and pre-encode windows
-    (RECIPE: a YAML recipe)."""
+    (RECIPE: a YAML recipe).
+
+    \b
+    Example: curate ingest --source lerobot:/data/my_dataset --fps 2 --out out
+    """
     from .stages.encode import NO_VAE_LINE, EncodeStage, encode_out_dir, random_vae_line, vae_configured
     from .stages.ingest import IngestStage, check_sources, ingest_out_dir
 
-    extra = [f"encode.vae_mode={vae_mode}"] * bool(vae_mode) + [f"encode.window_stride={window_stride}"] * bool(window_stride)
+    extra = typed_overrides({"encode.vae_mode": vae_mode, "encode.window_stride": window_stride})  # after --set
     r = load_recipe(recipe, list(overrides) + extra, out=out, sources=sources, fps=fps, resolution=resolution)
     do_encode = r["encode"].get("enabled", True) if encode is None else encode
     # no VAE weights: stop after the frame store (unless --encode asks for a random VAE)
@@ -81,7 +87,11 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mo
 @click.option("--codec", type=click.Choice(["libsvtav1", "h264"]), default="libsvtav1", show_default=True)
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
 def synth_cmd(g: Globals, out, episodes, seed, fps, resolution, types, families, codec, workers):
-    """Render the embedded robot dataset (LeRobot v3.0 + annotations.parquet + progress.parquet)."""
+    """Render the embedded robot dataset (LeRobot v3.0 + annotations.parquet + progress.parquet).
+
+    \b
+    Example: curate synth --out data/synth --episodes 30 --codec h264
+    """
     from .synth import run_synth
 
     w, h = resolution
@@ -101,7 +111,11 @@ def synth_cmd(g: Globals, out, episodes, seed, fps, resolution, types, families,
 def check_cmd(g: Globals, dataset, source_roots, trace, as_json):
     """Verify a filtered LeRobot dataset (or a `curate filter` output folder) against its sidecars —
     row counts, total_frames, fingerprint of meta/episodes + data files, index/episode/frame columns —
-    and optionally against its source; names every mismatch, exit 1 if any."""
+    and optionally against its source; names every mismatch, exit 1 if any.
+
+    \b
+    Example: curate check out/filtered --trace
+    """
     from .stages.check import run_check
 
     srcs = None

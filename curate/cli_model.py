@@ -3,13 +3,12 @@
 """
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 
-from .cli import (Globals, _run, command, finish, load_recipe, main, recipe_argument, run_options, set_option,
-                  start_ray)
+from .cli import (Globals, _run, command, finish, load_recipe, main, recipe_argument, run_options, schema_option,
+                  set_option, start_ray, typed_overrides)
 from .recipe import RecipeError
 from .stage import check_output
 
@@ -18,18 +17,25 @@ from .stage import check_output
 @command("train")
 @recipe_argument
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
-@click.option("--steps", type=click.IntRange(1), default=None, help="Optimizer steps (train.steps).")
-@click.option("--workers", type=click.IntRange(1), default=None,
-              help="Data-parallel Ray Train workers (train.workers; 1 = a single process).")
-@click.option("--batch-size", type=click.IntRange(1), default=None, help="Per-worker micro batch (train.batch_size).")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Peak learning rate (train.lr).")
+@schema_option("--steps", key="train.steps", type=click.IntRange(1), help="Optimizer steps (train.steps).")
+@schema_option("--workers", key="train.workers", type=click.IntRange(1),
+               help="Data-parallel Ray Train workers (train.workers; 1 = a single process).")
+@schema_option("--batch-size", key="train.batch_size", type=click.IntRange(1),
+               help="Per-worker micro batch (train.batch_size).")
+@schema_option("--lr", key="train.lr", type=click.FloatRange(min=0, min_open=True),
+               help="Peak learning rate (train.lr).")
 @set_option
 def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides):
-    """Train the WVM on the shards written by `curate ingest` (resumes from the last checkpoint)."""
+    """Train the WVM on the shards written by `curate ingest` (resumes from the last checkpoint).
+
+    \b
+    Example: curate train recipe.yaml --steps 2000 --lr 1e-4
+    """
     from .stages.train import run_train, train_out_dir
 
-    extra = [f"train.{k}={v}" for k, v in (("steps", steps), ("workers", workers), ("batch_size", batch_size),
-                                            ("lr", lr)) if v is not None]
+    # the named options after --set: they win
+    extra = typed_overrides({"train.steps": steps, "train.workers": workers, "train.batch_size": batch_size,
+                             "train.lr": lr})
     if recipe is None:
         raise RecipeError("train needs a recipe file")
     r = load_recipe(recipe, list(overrides) + extra, out=out)
@@ -48,33 +54,41 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
               help="Ingest output folder (default <output>/ingest).")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output root (recipe 'output'); tables go to <out>/quality.")
-@click.option("--stride", type=click.IntRange(1, 4), default=None, help="Window anchor stride (< h+1; default 1).")
-@click.option("--steps", type=click.IntRange(1), default=None, help="Euler steps from noise (default 1, paper).")
-@click.option("--samples", type=click.IntRange(1), default=None,
-              help="Noise samples per window, reusing the cached video keys/values (value_std).")
-@click.option("--seed", type=click.IntRange(0), default=None, help="Noise seed (default: the recipe seed).")
-@click.option("--batch-size", type=click.IntRange(1), default=None, help="Episodes in flight per actor (default 8).")
-@click.option("--block", type=click.IntRange(1), default=None,
-              help="Windows per episode encoded + video-cached at once (default 8).")
-@click.option("--exact/--fast", default=None,
-              help="Batch-invariant model calls (bit-identical for any batch size; default on CPU) or "
-                   "cross-episode concatenated calls (default on GPU).")
-@click.option("--episodes-per-unit", type=click.IntRange(1), default=None, help="Episodes per work unit (default 64).")
-@click.option("--gpus-per-actor", type=click.FloatRange(0), default=None, help="GPUs per scoring actor (default 0: CPU).")
-@click.option("--max-actors", type=click.IntRange(1), default=None, help="At most this many scoring actors.")
-@click.option("--device", default=None, help="auto | cpu | cuda | cuda:N (default auto).")
+@schema_option("--stride", key="score.stride", type=click.IntRange(1, 4), help="Window anchor stride (< h+1).")
+@schema_option("--steps", key="score.steps", type=click.IntRange(1), help="Euler steps from noise (paper: 1).")
+@schema_option("--samples", key="score.samples", type=click.IntRange(1),
+               help="Noise samples per window, reusing the cached video keys/values (value_std).")
+@schema_option("--seed", key="score.seed", type=click.IntRange(0), help="Noise seed (default: the recipe seed).")
+@schema_option("--batch-size", key="score.batch_size", type=click.IntRange(1), help="Episodes in flight per actor.")
+@schema_option("--block", key="score.block", type=click.IntRange(1),
+               help="Windows per episode encoded + video-cached at once.")
+@schema_option("--exact/--fast", key="score.exact",
+               help="Batch-invariant model calls (bit-identical for any batch size; default on CPU) or "
+                    "cross-episode concatenated calls (default on GPU).")
+@schema_option("--episodes-per-unit", key="score.episodes_per_unit", type=click.IntRange(1),
+               help="Episodes per work unit.")
+@schema_option("--gpus-per-actor", key="score.gpus_per_actor", type=click.FloatRange(0),
+               help="GPUs per scoring actor (0: CPU).")
+@schema_option("--max-actors", key="score.max_actors", type=click.IntRange(1), help="At most this many scoring actors.")
+@schema_option("--device", key="score.device", help="auto | cpu | cuda | cuda:N.")
 @set_option
 def score_cmd(g: Globals, recipe, checkpoint, ingest_dir, out, stride, steps, samples, seed, batch_size, block, exact,
               episodes_per_unit, gpus_per_actor, max_actors, device, overrides):
-    """Per-frame values for every trajectory -> <output>/quality/{values,chunks,episodes,segments}.parquet."""
+    """Per-frame values for every trajectory -> <output>/quality/{values,chunks,episodes,segments}.parquet.
+
+    Options not given take the recipe's `score:` value, else the recipe schema's default (shown).
+
+    \b
+    Example: curate score recipe.yaml --checkpoint out/train/final --stride 2
+    """
     from .stages.score import ScoreStage, quality_out_dir
 
     named = {"checkpoint": checkpoint, "ingest": ingest_dir, "stride": stride, "steps": steps, "samples": samples,
              "seed": seed, "batch_size": batch_size, "block": block, "exact": exact,
              "episodes_per_unit": episodes_per_unit, "gpus_per_actor": gpus_per_actor, "max_actors": max_actors,
              "device": device}
-    extra = [f"score.{k}={json.dumps(v)}" for k, v in named.items() if v is not None]
-    r = load_recipe(recipe, list(extra) + list(overrides), out=out)
+    typed = typed_overrides({f"score.{k}": v for k, v in named.items()})
+    r = load_recipe(recipe, typed + list(overrides), out=out)  # --set after the named options: --set wins
     stage = ScoreStage(quality_out_dir(r), r)
     check_output(stage, run_options(g))
     start_ray(g)
@@ -83,14 +97,18 @@ def score_cmd(g: Globals, recipe, checkpoint, ingest_dir, out, stride, steps, sa
 
 @main.group("pretrain")
 def pretrain_group():
-    """World-model pretraining on ingested data, no value labels needed: vae, video."""
+    """World-model pretraining on ingested data, no value labels needed: vae, video.
+
+    \b
+    Example: curate pretrain vae recipe.yaml && curate pretrain video recipe.yaml
+    """
 
 
 def _pretrain_options(which: str):
     def deco(f):
         for opt in (set_option,
-                    click.option("--steps", type=click.IntRange(1), default=None,
-                                 help=f"Optimizer steps (pretrain.{which}.steps)."),
+                    schema_option("--steps", key=f"pretrain.{which}.steps", type=click.IntRange(1),
+                                  help=f"Optimizer steps (pretrain.{which}.steps)."),
                     click.option("--out", type=click.Path(file_okay=False), default=None,
                                  help="Output root (recipe 'output')."),
                     recipe_argument):
@@ -102,7 +120,7 @@ def _pretrain_options(which: str):
 def _pretrain_recipe(recipe, out, steps, overrides, which):
     if recipe is None:
         raise RecipeError(f"pretrain {which} needs a recipe file")
-    extra = [f"pretrain.{which}.steps={steps}"] if steps is not None else []
+    extra = typed_overrides({f"pretrain.{which}.steps": steps})
     return load_recipe(recipe, list(overrides) + extra, out=out)
 
 
@@ -110,7 +128,11 @@ def _pretrain_recipe(recipe, out, steps, overrides, which):
 @_pretrain_options("vae")
 def pretrain_vae_cmd(g: Globals, recipe, out, steps, overrides):
     """Train the Wan2.2-architecture VAE as an autoencoder on the ingested frames
-    (-> <output>/pretrain/vae; resumes after a kill)."""
+    (-> <output>/pretrain/vae; resumes after a kill).
+
+    \b
+    Example: curate pretrain vae recipe.yaml --steps 500
+    """
     from .stages.pretrain import run_pretrain_vae
 
     r = _pretrain_recipe(recipe, out, steps, overrides, "vae")
@@ -123,7 +145,11 @@ def pretrain_vae_cmd(g: Globals, recipe, out, steps, overrides):
 @_pretrain_options("video")
 def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
     """Train the video stream alone with L_video on windows of every ingested episode
-    (encodes them first into <output>/pretrain/encode; -> the Wan-format <output>/pretrain/video)."""
+    (encodes them first into <output>/pretrain/encode; -> the Wan-format <output>/pretrain/video).
+
+    \b
+    Example: curate pretrain video recipe.yaml --steps 500
+    """
     from .stages.encode import EncodeStage
     from .stages.fit import value_recipe
     from .stages.ingest import ingest_out_dir
@@ -149,7 +175,11 @@ def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
 @set_option
 def fit_cmd(g: Globals, recipe, out, overrides):
     """ingest -> pretrain vae -> pretrain video -> encode -> train for the recipe's sources,
-    leaving <output>/train/final for `curate score` (every step resumes; a rerun skips what is done)."""
+    leaving <output>/train/final for `curate score` (every step resumes; a rerun skips what is done).
+
+    \b
+    Example: curate fit recipe.yaml --out out
+    """
     from .stages.fit import run_fit
 
     if recipe is None:

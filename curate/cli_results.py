@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from .cli import Globals, command, run_options, set_option, start_ray
+from .cli import Globals, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
 
 
@@ -19,28 +19,29 @@ from .stage import EXIT_USAGE, StageError
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: QUALITY_DIR/../filtered): one LeRobot v3.0 dataset per source "
                    "dataset + filter_report.json.")
-@click.option("--top", type=click.FloatRange(0, 1, min_open=True), default=None,
-              help="Keep chunks whose advantage is in the top fraction over all datasets (default 0.7); "
-                   "with --episodes: the top fraction of episodes by quality.")
+@schema_option("--top", key="filter.top", type=click.FloatRange(0, 1, min_open=True),
+               help="Keep chunks whose advantage is in the top fraction over all datasets; "
+                    "with --episodes: the top fraction of episodes by quality.")
 @click.option("--binary", is_flag=True, help="Keep chunks with advantage >= 0 (kappa = 0).")
 @click.option("--awr", is_flag=True, help="AWR weights w = min(exp(tau*delta), clip) (implies --mode weights).")
-@click.option("--tau", type=float, default=None, help="AWR temperature (paper: 10 RoboSuite, 2 AgileX; default 10).")
-@click.option("--clip", type=click.FloatRange(0, min_open=True), default=None, help="AWR weight ceiling (default 2).")
+@schema_option("--tau", key="filter.tau", type=float, help="AWR temperature (paper: 10 RoboSuite, 2 AgileX).")
+@schema_option("--clip", key="filter.clip", type=click.FloatRange(0, min_open=True), help="AWR weight ceiling.")
 @click.option("--episodes", "episodes_rule", is_flag=True, help="Keep or drop whole episodes by their quality score.")
-@click.option("--min-quality", type=float, default=None, help="With --episodes: keep episodes with quality >= this.")
-@click.option("--mode", type=click.Choice(["cut", "weights"]), default=None,
-              help="cut: kept runs become episodes (default); weights: the whole source, files linked, "
-                   "with weight/progress sidecars.")
-@click.option("--min-run", type=click.IntRange(1), default=None,
-              help="Drop kept runs shorter than this (frames; default: the dataset's action chunk H, recipe / "
-                   "catalog action_chunk), so every kept episode gives a chunked policy full action chunks.")
-@click.option("--merge-gap", type=click.IntRange(0), default=None,
-              help="Bridge gaps of fewer than this many dropped frames between kept runs of one episode "
-                   "(bridged frames: weight 0 in the sidecars; default 0, off).")
-@click.option("--extend", type=click.IntRange(0), default=None,
-              help="Append this many following source frames to each kept run (weight 0 in sample_weights and, "
-                   "for RA-BC, in sarm_progress; trained at full weight without RA-BC, and the filter says so; "
-                   "e.g. H-1 so the last kept chunks keep their actions). Default 0.")
+@schema_option("--min-quality", key="filter.min_quality", type=float,
+               help="With --episodes: keep episodes with quality >= this (instead of a top fraction).")
+@schema_option("--mode", key="filter.mode", type=click.Choice(["cut", "weights"]),
+               help="cut: kept runs become episodes (default; weights for --awr); weights: the whole source, "
+                    "files linked, with weight/progress sidecars.")
+@schema_option("--min-run", key="filter.min_run", type=click.IntRange(1),
+               help="Drop kept runs shorter than this (frames; default: the dataset's action chunk H, recipe / "
+                    "catalog action_chunk), so every kept episode gives a chunked policy full action chunks.")
+@schema_option("--merge-gap", key="filter.merge_gap", type=click.IntRange(0),
+               help="Bridge gaps of fewer than this many dropped frames between kept runs of one episode "
+                    "(bridged frames: weight 0 in the sidecars; 0: off).")
+@schema_option("--extend", key="filter.extend", type=click.IntRange(0),
+               help="Append this many following source frames to each kept run (weight 0 in sample_weights and, "
+                    "for RA-BC, in sarm_progress; trained at full weight without RA-BC, and the filter says so; "
+                    "e.g. H-1 so the last kept chunks keep their actions).")
 @click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
 @click.option("--catalog", type=click.Path(exists=True), default=None,
               help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
@@ -65,7 +66,13 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
                merge_gap, extend, datasets, catalog, source_roots, recipe, copy_files, merge_name, allow_missing,
                compact, repo_ids):
     """Filter / weight the scored datasets into LeRobot v3.0 datasets without re-encoding (QUALITY_DIR:
-    the quality/ folder `curate score` wrote)."""
+    the quality/ folder `curate score` wrote; what is dropped and why: OUT/dropped.parquet).
+
+    Options not given take the --recipe's `filter:` value, else the recipe schema's default (shown).
+
+    \b
+    Example: curate filter out/quality --top 0.5 --out out/filtered
+    """
     from .stages.filter import FilterConfig, run_filter
 
     rules = [n for n, on in (("binary", binary), ("awr", awr), ("episodes", episodes_rule)) if on]
@@ -89,18 +96,13 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
             v = hub.resolve(v)
         srcs[k] = v
 
-    def pick(cli, key, default):
-        return cli if cli is not None else fsec.get(key, default)
-
-    rule = rules[0] if rules else fsec.get("rule", "top")
-    cfg = FilterConfig(rule=rule, top=float(pick(top, "top", 0.7)), tau=float(pick(tau, "tau", 10.0)),
-                       clip=float(pick(clip, "clip", 2.0)), min_quality=pick(min_quality, "min_quality", None),
-                       mode=pick(mode, "mode", None), min_run=pick(min_run, "min_run", None),
-                       merge_gap=int(pick(merge_gap, "merge_gap", 0)),
-                       extend=int(pick(extend, "extend", 0)),
-                       hardlink=not copy_files and bool(fsec.get("hardlink", True)), datasets=tuple(datasets),
-                       allow_missing=allow_missing or bool(fsec.get("allow_missing", False)),
-                       merge=merge_name or fsec.get("merge"), compact=compact or bool(fsec.get("compact", False)))
+    # the options given, over the recipe's filter section, over the schema defaults (FilterConfig)
+    given = {"rule": rules[0] if rules else None, "top": top, "tau": tau, "clip": clip, "min_quality": min_quality,
+             "mode": mode, "min_run": min_run, "merge_gap": merge_gap, "extend": extend, "merge": merge_name or None,
+             "hardlink": False if copy_files else None, "allow_missing": True if allow_missing else None,
+             "compact": True if compact else None}
+    cfg = FilterConfig.from_section({**fsec, **{k: v for k, v in given.items() if v is not None}},
+                                    datasets=tuple(datasets))
     out = out or str(Path(quality_dir).resolve().parent / "filtered")
     rep = run_filter(quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r, overwrite=g.overwrite)
     k = rep.get("kappa")
@@ -155,7 +157,11 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
 @click.option("--group-by", default="dataset", show_default=True, help="Annotation column of the table rows.")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Write metrics.json/md, plots here.")
 def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root, group_by, out):
-    """Suboptimal-Value-Bench: Hesitation-RMSE, Retry-VOC, Expert-VOC."""
+    """Suboptimal-Value-Bench: Hesitation-RMSE, Retry-VOC, Expert-VOC.
+
+    \b
+    Example: curate bench --values out/quality --annotations data/synth/annotations.parquet --out out/bench
+    """
     from .stages.bench import run_bench
 
     if values and Path(values).is_dir():
@@ -193,7 +199,11 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
               help="Report folder (default: QUALITY_DIR/../report); open OUT/index.html.")
 def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos,
                out):
-    """A self-contained report folder of a scored run (page, data and source videos)."""
+    """A self-contained report folder of a scored run (page, data and source videos).
+
+    \b
+    Example: curate report out/quality --annotations data/synth/annotations.parquet
+    """
     import json
 
     from .stages.report import build_report, find_filter_report
@@ -235,7 +245,11 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
                    "curate/assets/demo_model (default: recipe demo.model, 'shipped').")
 @set_option
 def demo_cmd(g: Globals, out, quick, train, overrides):
-    """The whole path on the embedded data: synth -> ingest [-> encode -> train] -> score -> bench -> filter -> report."""
+    """The whole path on the embedded data: synth -> ingest [-> encode -> train] -> score -> bench -> filter -> report.
+
+    \b
+    Example: curate demo --out out/demo --quick
+    """
     from .stages.demo import format_summary, run_demo
 
     start_ray(g)

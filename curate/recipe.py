@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import re
 from pathlib import Path
@@ -18,6 +19,38 @@ class RecipeError(ValueError):
 
 def schema(name: str) -> dict:
     return json.loads((SCHEMA_DIR / name).read_text())
+
+
+@functools.lru_cache(maxsize=None)
+def _recipe_defs() -> dict:
+    return schema("recipe.schema.json")["$defs"]
+
+
+def section_defaults(section: str) -> dict:
+    """``{key: default}`` of a recipe section (``$defs[section]`` of the recipe schema): the one place
+    a default is written. Keys without a ``default`` map to None; nested objects give nested dicts."""
+    return _defaults_of(_recipe_defs()[section])
+
+
+def _defaults_of(node: dict) -> dict:
+    out = {}
+    for k, v in node.get("properties", {}).items():
+        if "default" in v:
+            out[k] = copy.deepcopy(v["default"])
+        elif v.get("type") == "object" and "properties" in v:
+            out[k] = _defaults_of(v)
+        else:
+            out[k] = None
+    return out
+
+
+def schema_default(key: str):
+    """The schema default of ``section.key`` (e.g. ``filter.top``; nested keys dotted)."""
+    section, *rest = key.split(".")
+    d = section_defaults(section)
+    for k in rest:
+        d = d[k]
+    return d
 
 
 def _where(path) -> str:
@@ -46,21 +79,22 @@ def validate(recipe: Any) -> dict:
 
 
 def with_defaults(recipe: dict) -> dict:
+    """Fill the keys every stage relies on with the schema's defaults (the other sections' defaults
+    are read by each stage with :func:`section_defaults`)."""
+    top = {k: v.get("default") for k, v in schema("recipe.schema.json")["properties"].items()}
+    src, hold, ing = section_defaults("source"), section_defaults("holdout"), section_defaults("ingest")
     r = copy.deepcopy(recipe)
-    r.setdefault("seed", 0)
-    r.setdefault("resolution", [256, 256])
+    r.setdefault("seed", top["seed"])
+    r.setdefault("resolution", copy.deepcopy(top["resolution"]))
     for s in r["sources"]:
-        s.setdefault("fps", 2.0)
-        s.setdefault("camera", None)
-        s.setdefault("splits", ["train"])
-        s.setdefault("embodiment", None)
-        s.setdefault("action_chunk", 10)
-        s.setdefault("holdout", {"rule": "none"})
-        s["holdout"].setdefault("fraction", 0.05)
-        s["holdout"].setdefault("seed", 0)
-    ing = r.setdefault("ingest", {})
-    ing.setdefault("episodes_per_shard", 64)
-    ing.setdefault("frame_quality", 95)
+        for k in ("fps", "camera", "splits", "embodiment", "action_chunk"):
+            s.setdefault(k, copy.deepcopy(src[k]))
+        s.setdefault("holdout", {"rule": hold["rule"]})
+        for k in ("fraction", "seed"):
+            s["holdout"].setdefault(k, hold[k])
+    ing_sec = r.setdefault("ingest", {})
+    for k in ("episodes_per_shard", "frame_quality"):
+        ing_sec.setdefault(k, ing[k])
     for section in ("encode", "model", "train", "score", "filter", "bench"):
         r.setdefault(section, {})
     return r
@@ -88,8 +122,11 @@ def read_raw(path: str | Path) -> dict:
     return loaded
 
 
-def load(path: str | Path | None = None, overrides: list[str] | None = None, base: dict | None = None) -> dict:
-    """Read a recipe, merge it over ``base``, apply ``key.path=value`` overrides, validate."""
+def load(path: str | Path | None = None, overrides: list | None = None, base: dict | None = None) -> dict:
+    """Read a recipe, merge it over ``base``, apply the overrides in order, validate.
+
+    An override is a ``"key.path=value"`` string (``--set``; the value parsed as YAML) or a
+    ``(key.path, value)`` pair (a typed command-line option; the value set as it is)."""
     recipe: dict = copy.deepcopy(base) if base else {}
     if path is not None:
         recipe.update(read_raw(path))
@@ -101,19 +138,31 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None, bas
 _KEY = re.compile(r"[^.\[\]]+")
 
 
-def apply_override(recipe: dict, override: str) -> None:
-    """``sources[0].fps=3`` or ``train.steps=100``: the value is parsed as YAML."""
+def apply_override(recipe: dict, override) -> None:
+    """``sources[0].fps=3`` or ``train.steps=100``: the value is parsed as YAML; a ``(key, value)``
+    pair sets the value unparsed."""
+    if isinstance(override, tuple):
+        key, value = override
+        _set_path(recipe, key, value, f"{key}={value!r}")
+        return
     if "=" not in override:
         raise RecipeError(f"override {override!r}: expected KEY=VALUE")
     key, raw = override.split("=", 1)
-    parts = [int(p) if p.isdigit() else p for p in _KEY.findall(key)]
-    if not parts:
+    if not _KEY.findall(key):
         raise RecipeError(f"override {override!r}: empty key")
     try:
         value = yaml.safe_load(raw)
     except yaml.YAMLError as exc:  # '[1' or a '!!python/...' tag: safe_load refuses, never runs it
         raise RecipeError(f"override --set {override!r}: the value {raw!r} is not valid YAML "
                           f"({yaml_problem(exc)})") from exc
+    _set_path(recipe, key, value, override)
+
+
+def _set_path(recipe: dict, key: str, value: Any, override: str) -> None:
+    """Set ``recipe[key.path] = value`` (lists indexed ``[i]``, appended at ``[len]``)."""
+    parts = [int(p) if p.isdigit() else p for p in _KEY.findall(key)]
+    if not parts:
+        raise RecipeError(f"override {override!r}: empty key")
     node: Any = recipe
     for i, p in enumerate(parts[:-1]):
         nxt = parts[i + 1]

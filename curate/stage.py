@@ -24,8 +24,6 @@ The Ray actor pool lives in :mod:`curate.actor_pool`, progress display in
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 import time
@@ -33,7 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from . import __version__, atomic
+from . import manifest as manifests
+from .manifest import config_digest
 from .progress import _PROGRESS, _Progress, progress_note, reset_progress  # noqa: F401
 
 log = logging.getLogger(__name__)
@@ -150,8 +149,7 @@ class Stage:
         return []
 
     def config_hash(self) -> str:
-        blob = json.dumps({"stage": self.name, **self.config()}, sort_keys=True, default=str)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        return config_digest({"stage": self.name, **self.config()})
 
 
 @dataclass
@@ -244,13 +242,9 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     ids = [u.id for u in plan.units]
     if len(set(ids)) != len(ids):
         raise StageError(f"{stage.name}: duplicate unit ids in the plan")
-    manifest = {
-        "stage": stage.name, "code_version": __version__, "config_hash": stage.config_hash(),
-        "config": stage.config(), "inputs": plan.inputs, "status": "running",
-        "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "files": claim.prior_files,
-    }
-    manifest_path = out / "_manifest.json"
-    atomic.write_json(manifest_path, manifest)
+    manifest = manifests.started(stage.name, stage.config_hash(), stage.config(), plan.inputs,
+                                 files=claim.prior_files)
+    manifests.write(out, manifest)
 
     done = _load_done(stage)
     wanted = set(ids)
@@ -289,12 +283,11 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
         units_skipped=len(set(done) & wanted),
         items_ok=sum(r.items_ok for r in ordered), items_failed=sum(r.items_failed for r in ordered + failed),
         n_errors=len(errors), seconds=time.monotonic() - t0, stopped_early=stopped, summary=summary or {})
-    manifest.update(status="done" if report.exit_code == 0 else "partial",
-                    finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                    counts={k: getattr(report, k) for k in ("units_total", "units_ok", "units_failed",
-                                                            "units_skipped", "items_ok", "items_failed",
-                                                            "n_errors")},
-                    seconds=round(report.seconds, 3), summary=summary or {})
-    manifest["files"] = sorted(set(claim.listing()) | {"_manifest.json"})
-    atomic.write_json(manifest_path, manifest)
+    manifests.finished(manifest, "done" if report.exit_code == 0 else "partial",
+                       counts={k: getattr(report, k) for k in ("units_total", "units_ok", "units_failed",
+                                                               "units_skipped", "items_ok", "items_failed",
+                                                               "n_errors")},
+                       seconds=round(report.seconds, 3), summary=summary or {},
+                       files=sorted(set(claim.listing()) | {"_manifest.json"}))
+    manifests.write(out, manifest)
     return report

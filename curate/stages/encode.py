@@ -41,16 +41,12 @@ from typing import Any
 import numpy as np
 
 from .. import atomic
+from ..recipe import section_defaults
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
 
-ENCODE_DEFAULTS: dict[str, Any] = {
-    "enabled": True, "window_stride": 1, "rewind_ratio": 0.5, "plateau_ratio": 0.1,
-    "vae_mode": "window", "latent_dtype": "bfloat16", "shard_max_samples": 1000,
-    "shard_max_mb": 256, "batch_size": 8, "pools": ["train"], "gpus_per_worker": 0.0,
-    "cpus_per_worker": 1.0, "max_workers": None, "purpose": "value",
-}
-MODEL_ENCODER_DEFAULTS: dict[str, Any] = {"vae": "vae-small", "vae_path": None, "vae_seed": 0,
-                                          "text": "text-tiny", "text_path": None, "text_seed": 0}
+ENCODE_DEFAULTS: dict[str, Any] = section_defaults("encode")  # recipe.schema.json $defs.encode
+MODEL_ENCODER_DEFAULTS: dict[str, Any] = {k: section_defaults("model")[k] for k in (
+    "vae", "vae_path", "vae_seed", "text", "text_path", "text_seed")}
 
 
 def encode_config(recipe: dict) -> dict:

@@ -14,6 +14,8 @@ Inputs
 
 Rules (paper Appendix E; κ computed once over all datasets together and recorded)
 ------------------------------------------------------------------------------------
+The classes of :mod:`.filter_rules` (defaults: the recipe schema's ``filter`` section):
+
 * ``top`` (default, F=0.7): keep chunk t iff Δ_t ≥ κ, κ the top-F threshold of all finite Δ;
 * ``binary``: κ = 0; ``awr``: w = min(exp(τΔ), δ) — weights only (``--mode weights``);
 * ``episodes``: keep whole episodes whose ``quality`` is in the top F (or ≥ ``min_quality``).
@@ -26,7 +28,8 @@ episodes, video entries point into the hard-linked source files, no re-encoding;
 ``--mode weights``: the whole source, files hard-linked, v3.0 metadata copied or — for
 other layouts — written), each with the sidecars below keyed by that dataset's global
 ``index``; ``DIR/filter_report.json`` (``schemas/filter_report.schema.json``);
-``DIR/_manifest.json``.
+``DIR/dropped.parquet`` (one row per dropped run and why: :mod:`.filter_dropped`,
+``schemas/dropped.schema.json``); ``DIR/_manifest.json`` (:mod:`curate.manifest`).
 
 Sidecars (per output dataset, keyed by ITS global ``index``; :mod:`curate.lerobot.sidecars`)
 ------------------------------------------------------------------------------------------
@@ -54,7 +57,6 @@ mismatch listed (:class:`QualityMismatch`).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -65,40 +67,57 @@ from typing import Any
 
 import numpy as np
 
-from .. import __version__, atomic
+from .. import __version__, atomic, manifest as manifests
 from ..lerobot import cut, lineage, rabc, runs as chunk_runs
+from ..recipe import section_defaults
 from ..stage import StageError
 from .filter_inputs import (Prepared, _action_chunk, _catalog, find_catalog, find_sources,  # noqa: F401
                             pd_fill, prepare_dataset)
 from .filter_quality import (MAX_LISTED, Quality, QualityMismatch, _read, load_quality)  # noqa: F401
-from .filter_rules import MODES, RULES, _honoured, apply_rule
+from .filter_dropped import DROPPED, dataset_rows, write_dropped
+from .filter_rules import MODES, REGISTRY, RULES, Decision, Rule, _honoured, apply_rule, make_rule  # noqa: F401
 
 log = logging.getLogger(__name__)
 
 LEROBOT_FORMATS = ("lerobot", "lerobot-v2.1", "lerobot-v3.0", "lerobot-v2", "lerobot-v3")
 
 
+_D = section_defaults("filter")  # the defaults: recipe.schema.json $defs.filter, nowhere else
+
+
 @dataclass
 class FilterConfig:
-    rule: str = "top"
-    top: float = 0.7
-    tau: float = 10.0
-    clip: float = 2.0
-    min_quality: float | None = None
-    mode: str | None = None  # default: cut (weights for awr)
-    min_run: int | None = None  # None: the dataset's action chunk H (recipe / catalog action_chunk)
-    merge_gap: int = 0  # bridge gaps of fewer dropped frames than this between kept runs of an episode
-    extend: int = 0
-    hardlink: bool = True
+    """One ``curate filter`` configuration; every default is the recipe schema's (``filter:`` section)."""
+    rule: str = _D["rule"]
+    top: float = _D["top"]
+    tau: float = _D["tau"]
+    clip: float = _D["clip"]
+    min_quality: float | None = _D["min_quality"]
+    mode: str | None = _D["mode"]  # None: cut (weights for a weights-only rule: awr)
+    min_run: int | None = _D["min_run"]  # None: the dataset's action chunk H (recipe / catalog action_chunk)
+    merge_gap: int = _D["merge_gap"]  # bridge gaps of fewer dropped frames than this between kept runs
+    extend: int = _D["extend"]
+    hardlink: bool = _D["hardlink"]
     datasets: tuple[str, ...] = ()
-    allow_missing: bool = False
-    merge: str | None = None  # name of the one merged output dataset (None: one output per dataset)
-    compact: bool = False  # cut mode: kept runs into new video files by packet copy (curate/lerobot/compact.py)
+    allow_missing: bool = _D["allow_missing"]
+    merge: str | None = _D["merge"]  # name of the one merged output dataset (None: one output per dataset)
+    compact: bool = _D["compact"]  # cut mode: kept runs into new video files by packet copy (lerobot/compact.py)
+
+    @classmethod
+    def from_section(cls, section: dict, **extra) -> "FilterConfig":
+        """From a recipe ``filter:`` section (keys of the schema; missing ones take its defaults),
+        numbers and flags as their field's type (an integer ``top: 1`` hashes as ``1.0``)."""
+        d = {**_D, **{k: v for k, v in section.items() if k in _D}}
+        for k, ty in (("top", float), ("tau", float), ("clip", float), ("merge_gap", int), ("extend", int),
+                      ("hardlink", bool), ("allow_missing", bool), ("compact", bool)):
+            d[k] = ty(d[k])
+        return cls(**{**d, **extra})
 
     def resolved_mode(self) -> str:
-        m = self.mode or ("weights" if self.rule == "awr" else "cut")
-        if self.rule == "awr" and m != "weights":
-            raise StageError("--awr produces weights, not a filter: use it with --mode weights")
+        weights_only = self.rule in REGISTRY and REGISTRY[self.rule].weights_only
+        m = self.mode or ("weights" if weights_only else "cut")
+        if weights_only and m != "weights":
+            raise StageError(f"--{self.rule} produces weights, not a filter: use it with --mode weights")
         return m
 
     def check(self) -> None:
@@ -125,8 +144,7 @@ class FilterConfig:
 # ============================================================================ run
 
 def config_hash(cfg: FilterConfig, inputs: dict) -> str:
-    blob = json.dumps({"stage": "filter", **cfg.as_dict(), "inputs": inputs}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return manifests.config_digest({"stage": "filter", **cfg.as_dict(), "inputs": inputs})
 
 
 def _warn_skipped(name: str, root: str, skipped: list[dict]) -> None:
@@ -152,7 +170,7 @@ def _check_out(out: Path, guarded: list, overwrite: bool) -> dict | None:
 
     def legacy() -> list[str]:  # written before manifests listed files: what its report names
         rep = _read_json_file(out / "filter_report.json")
-        return ["_manifest.json", "filter_report.json"] + list(
+        return ["_manifest.json", "filter_report.json", DROPPED] + list(
             outputs.owned_files(out, list((rep.get("datasets") or {}).keys())))
 
     return outputs.check_replaceable(out, "filter", legacy)
@@ -209,7 +227,9 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     row_sel = np.isin(q.dataset[q.row_ep], names)
 
     # ---- the rule, over the whole training set (every selected dataset together)
-    finite, keep, weight, kappa, kappa_episodes = apply_rule(cfg, q, qdir, names, row_sel)
+    rule = make_rule(cfg)
+    dec = apply_rule(cfg, q, qdir, names, row_sel)
+    finite, kappa, kappa_episodes = np.isfinite(q.delta), dec.kappa, dec.kappa_episodes
 
     # ---- match every dataset; collect every problem before writing anything
     cats = _catalog(cat_path)
@@ -245,11 +265,9 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
 
     report: dict[str, Any] = {
         "version": 1, "rule": cfg.rule, "mode": mode, "kappa": kappa, "kappa_episodes": kappa_episodes,
-        "top": cfg.top if cfg.rule in ("top", "episodes") and cfg.min_quality is None else None,
-        "tau": cfg.tau if cfg.rule == "awr" else None, "clip": cfg.clip if cfg.rule == "awr" else None,
-        "min_run": cfg.min_run, "merge_gap": cfg.merge_gap, "extend": cfg.extend,
+        **rule.report_params(), "min_run": cfg.min_run, "merge_gap": cfg.merge_gap, "extend": cfg.extend,
         "chunks_total": int(row_sel.sum()), "chunks_finite": int((row_sel & finite).sum()),
-        "chunks_kept": int((keep & row_sel).sum()) if cfg.rule != "awr" else None,
+        "chunks_kept": int((dec.keep & row_sel).sum()) if not rule.weights_only else None,
         "datasets": {}, "inputs": inputs,
     }
     if report["chunks_kept"] is not None:
@@ -259,9 +277,10 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     with lock, atomic.atomic_path(out) as tmp:
         _check_out(out, guarded, overwrite)  # again, under the lock
         tmp.mkdir(parents=True)
+        dropped: list[dict] = []
         for p in prepared:
             try:
-                report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, keep, weight, mode, cfg, prov)
+                report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, dec, rule, mode, cfg, prov, dropped)
                 _finish_dataset(tmp / p.name, report, report["datasets"][p.name], cfg, qdir)
             except cut.CutError as e:  # the whole output is dropped: nothing partial is left
                 raise StageError(f"dataset {p.name!r} ({p.src.root}): {e} (nothing was written)") from e
@@ -272,14 +291,14 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
                 "bytes_reencoded")}
         report["totals"] = tot
         report["action_chunk"] = _chunk_totals(report["datasets"])
+        report["dropped"] = write_dropped(tmp / DROPPED, dropped)
         report["seconds"] = round(time.monotonic() - t0, 3)
         report["timings"] = {"load_quality": round(t_load, 3), "load_quality_cpu": round(c_load, 3),
                              "match": round(t_match, 3), "match_cpu": round(c_match, 3),
                              "cpu": round(time.process_time() - c0, 3)}
         atomic.write_json(tmp / "filter_report.json", report)
-        manifest = {"stage": "filter", "code_version": __version__, "config_hash": chash, "config": cfg.as_dict(),
-                    "inputs": inputs, "status": "done", "counts": tot, "seconds": report["seconds"],
-                    "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        manifest = manifests.finished(manifests.started("filter", chash, cfg.as_dict(), inputs), "done",
+                                      counts=tot, seconds=report["seconds"])
         outputs.write_listing_manifest(tmp, manifest)
     return report
 
@@ -326,8 +345,10 @@ def _lineage(p: Prepared, q: Quality, qrows: np.ndarray) -> dict:
     return lineage.build(qrows, q.row_ep, q.frame, q.dataset, q.key, ep_src, q.index_col, p.spec["lineage_sources"])
 
 
-def _write_dataset(root: Path, p: Prepared, q: Quality, keep: np.ndarray, weight: np.ndarray, mode: str,
-                   cfg: FilterConfig, prov: dict) -> dict:
+def _write_dataset(root: Path, p: Prepared, q: Quality, dec: Decision, rule: Rule, mode: str,
+                   cfg: FilterConfig, prov: dict, dropped: list) -> dict:
+    """One output dataset; appends its ``dropped.parquet`` rows (:mod:`.filter_dropped`) to ``dropped``."""
+    keep, weight = dec.keep, dec.weight
     src = p.src
     q_eps = p.q_eps
     starts, lens = q.ep_start[q_eps], q.ep_len[q_eps]
@@ -351,6 +372,10 @@ def _write_dataset(root: Path, p: Prepared, q: Quality, keep: np.ndarray, weight
         seg_a = runs.start - ep_row0[seg_q]
         seg_b = runs.end - ep_row0[seg_q]
         out_rows, _, _ = cut.expand_segments(runs.start, runs.end - runs.start)
+        in_out = np.zeros(len(rows), bool)
+        in_out[out_rows] = True
+        dropped.append(dataset_rows(p.name, rows, row_e, in_out, dec, rule, mode, int(min_run), q.dataset, q.key,
+                                    src.ep_index[p.src_pos], p.q_eps, q.frame))
         rep.update(frames_kept_by_rule=int(k.sum()), runs_dropped_short=runs.n_short,
                    frames_dropped_short=runs.short_frames, min_run=int(min_run), gaps_bridged=runs.n_bridged,
                    frames_bridged=runs.bridged_frames, frames_extended=runs.extended_frames,
@@ -374,10 +399,12 @@ def _write_dataset(root: Path, p: Prepared, q: Quality, keep: np.ndarray, weight
                    sidecars=_sidecar_names(value), phases=res.phases)
     else:  # weights: the whole source, sidecars over the scored frames
         w = weight[rows]
+        dropped.append(dataset_rows(p.name, rows, row_e, w > 0, dec, rule, mode, None, q.dataset, q.key,
+                                    src.ep_index[p.src_pos], p.q_eps, q.frame))
         rep["chunk"] = chunk_runs.chunk_summary(lens, lens, p.action_chunk)
-        rp, rep["rabc"] = rabc.for_rule(w, lens, p.action_chunk, continuous=cfg.rule == "awr")
+        rp, rep["rabc"] = rabc.for_rule(w, lens, p.action_chunk, continuous=rule.continuous)
         rep["honoured_by"] = _honoured(mode, p.action_chunk, int((w == 0).sum()))
-        if cfg.rule == "awr":
+        if rule.continuous:
             rep["honoured_by"]["warning"] = ("AWR weights: released lerobot trains on every frame at full weight "
                                              "unless RA-BC is on; RA-BC's weights follow the AWR weights' order, "
                                              "not their ratios (see rabc.agreement)")

@@ -1,10 +1,26 @@
-"""``curate filter``'s rules (paper Appendix E): κ and the per-frame keep / weight arrays of
-``top`` / ``binary`` / ``awr`` / ``episodes`` over all selected datasets together
-(:func:`apply_rule`), and which released lerobot honours which part of an output (:func:`_honoured`)."""
+"""``curate filter``'s rules (paper Appendix E) as small classes, and which released lerobot
+honours which part of an output (:func:`_honoured`).
+
+A rule is a :class:`Rule` subclass registered in :data:`REGISTRY` (docs/architecture.md, "How to
+add a filter rule"). :meth:`Rule.decide` is pure: per-row Δ (and, for an episode rule, per-episode
+quality) in, a :class:`Decision` out — per quality row whether a cut keeps it, its weight, and for
+every row it does not keep the reason code, the value compared and the threshold (what
+``dropped.parquet`` records). κ is computed once over the rows of every selected dataset together.
+
+* :class:`TopFraction` (``top``, default F=0.7): keep row t iff Δ_t ≥ κ, κ the top-F threshold of
+  all finite Δ;
+* :class:`Binary` (``binary``): κ = 0;
+* :class:`AWR` (``awr``): w = min(exp(τΔ), δ), weights only (NaN Δ weigh 1.0), nothing dropped;
+* :class:`EpisodeQuality` (``episodes``): whole episodes whose ``quality`` is in the top F (or ≥
+  ``min_quality``).
+
+Rows with a NaN Δ (or an episode with a NaN quality) are never kept by a threshold rule.
+"""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -15,42 +31,144 @@ from .filter_quality import Quality, _episode_quality
 if TYPE_CHECKING:
     from .filter import FilterConfig
 
-RULES = ("top", "binary", "awr", "episodes")
 MODES = ("cut", "weights")
 
+# per-row reason codes of a Decision (0: kept by the rule)
+KEPT, BELOW, NOT_FINITE = 0, 1, 2
 
-def apply_rule(cfg: FilterConfig, q: Quality, qdir: Path, names: list[str], row_sel: np.ndarray):
-    """(finite, keep, weight, kappa, kappa_episodes) of the rule over the rows ``row_sel`` (datasets ``names``)."""
+
+@dataclass
+class Decision:
+    """A rule's verdict over N quality rows.
+
+    ``keep`` (N,) bool: the rows a cut keeps; ``weight`` (N,) float32: ``sample_weights.parquet`` in
+    weights mode; ``code`` (N,) int8: :data:`KEPT`, :data:`BELOW` (value < threshold) or
+    :data:`NOT_FINITE`; ``value`` (N,) float64: what the rule compared per row (Δ, or the row's
+    episode quality); ``threshold``: what it was compared with (κ or κ_episodes; None: no threshold)."""
+    keep: np.ndarray
+    weight: np.ndarray
+    code: np.ndarray
+    value: np.ndarray
+    threshold: float | None = None
+    kappa: float | None = None
+    kappa_episodes: float | None = None
+
+
+class Rule:
+    """One filter rule. Subclasses set ``name`` (the ``filter.rule`` value), ``subject`` (the name of
+    the compared value in ``dropped.parquet`` reasons) and implement :meth:`decide`."""
+
+    name: ClassVar[str]
+    subject: ClassVar[str] = "delta"
+    weights_only: ClassVar[bool] = False  # produces weights, not a filter: --mode weights only
+    continuous: ClassVar[bool] = False  # weights other than 0/1 (RA-BC encoding, lerobot warning)
+    uses_episode_quality: ClassVar[bool] = False  # decide() needs episodes.parquet's quality
+
+    def __init__(self, cfg: "FilterConfig"):
+        self.cfg = cfg
+
+    def decide(self, delta: np.ndarray, row_sel: np.ndarray, row_ep: np.ndarray | None = None,
+               quality: np.ndarray | None = None, ep_sel: np.ndarray | None = None) -> Decision:
+        """``delta`` (N,) per-row Δ (NaN allowed); ``row_sel`` (N,) bool: rows of the selected
+        datasets (κ is computed over them); ``row_ep`` (N,) episode id per row, ``quality`` (E,) and
+        ``ep_sel`` (E,) bool — given when :attr:`uses_episode_quality`."""
+        raise NotImplementedError
+
+    def report_params(self) -> dict:
+        """The parameters ``filter_report.json`` records (None: not used by this rule)."""
+        return {"top": None, "tau": None, "clip": None}
+
+    def reason(self, code: int) -> str:
+        """The ``dropped.parquet`` reason of a code, e.g. ``delta_below_kappa``."""
+        return f"{self.subject}_below_kappa" if code == BELOW else f"{self.subject}_not_finite"
+
+
+def _threshold(delta: np.ndarray, kappa: float) -> Decision:
+    """Keep Δ ≥ κ (NaN never), as 0/1 weights."""
+    finite = np.isfinite(delta)
+    keep = filter_weights(np.where(finite, delta, -np.inf), kappa).astype(bool)
+    code = np.where(keep, KEPT, np.where(finite, BELOW, NOT_FINITE)).astype(np.int8)
+    return Decision(keep, keep.astype(np.float32), code, np.asarray(delta, np.float64), kappa, kappa=kappa)
+
+
+class TopFraction(Rule):
+    """Keep the rows whose Δ is in the top ``cfg.top`` fraction of all finite Δ (one κ)."""
+    name = "top"
+
+    def decide(self, delta, row_sel, row_ep=None, quality=None, ep_sel=None) -> Decision:
+        finite = np.isfinite(delta)
+        return _threshold(delta, top_fraction_threshold(delta[row_sel & finite], self.cfg.top))
+
+    def report_params(self) -> dict:  # (top is recorded as None when a min_quality is configured too)
+        return {**super().report_params(), "top": self.cfg.top if self.cfg.min_quality is None else None}
+
+
+class Binary(Rule):
+    """Keep the rows with Δ ≥ 0 (κ = 0)."""
+    name = "binary"
+
+    def decide(self, delta, row_sel, row_ep=None, quality=None, ep_sel=None) -> Decision:
+        return _threshold(delta, 0.0)
+
+
+class AWR(Rule):
+    """Advantage-weighted regression weights min(exp(τΔ), δ); a NaN Δ weighs 1.0; nothing dropped."""
+    name = "awr"
+    weights_only = True
+    continuous = True
+
+    def decide(self, delta, row_sel, row_ep=None, quality=None, ep_sel=None) -> Decision:
+        finite = np.isfinite(delta)
+        weight = np.where(finite, awr_weights(np.where(finite, delta, 0.0), self.cfg.tau, self.cfg.clip),
+                          1.0).astype(np.float32)
+        n = len(delta)
+        return Decision(np.ones(n, bool), weight, np.zeros(n, np.int8), np.asarray(delta, np.float64))
+
+    def report_params(self) -> dict:
+        return {**super().report_params(), "tau": self.cfg.tau, "clip": self.cfg.clip}
+
+
+class EpisodeQuality(Rule):
+    """Keep whole episodes whose quality is in the top ``cfg.top`` (or ≥ ``cfg.min_quality``)."""
+    name = "episodes"
+    subject = "quality"
+    uses_episode_quality = True
+
+    def decide(self, delta, row_sel, row_ep=None, quality=None, ep_sel=None) -> Decision:
+        qual = np.asarray(quality, np.float64)
+        if self.cfg.min_quality is not None:
+            k = float(self.cfg.min_quality)
+        else:
+            k = top_fraction_threshold(qual[ep_sel], self.cfg.top)
+        ok = np.isfinite(qual)
+        ep_keep = ok & (qual >= k)
+        ep_code = np.where(ep_keep, KEPT, np.where(ok, BELOW, NOT_FINITE)).astype(np.int8)
+        keep = ep_keep[row_ep]
+        return Decision(keep, keep.astype(np.float32), ep_code[row_ep], qual[row_ep], k, kappa_episodes=k)
+
+    def report_params(self) -> dict:
+        return {**super().report_params(), "top": self.cfg.top if self.cfg.min_quality is None else None}
+
+
+REGISTRY: dict[str, type[Rule]] = {c.name: c for c in (TopFraction, Binary, AWR, EpisodeQuality)}
+RULES = tuple(REGISTRY)
+
+
+def make_rule(cfg: "FilterConfig") -> Rule:
+    return REGISTRY[cfg.rule](cfg)
+
+
+def apply_rule(cfg: FilterConfig, q: Quality, qdir: Path, names: list[str], row_sel: np.ndarray) -> Decision:
+    """The rule's :class:`Decision` over every quality row; κ from the rows ``row_sel`` (datasets ``names``)."""
     delta = q.delta
     finite = np.isfinite(delta)
     if not finite[row_sel].any():
         raise InputError("no finite advantage", qdir / "chunks.parquet",
                          f"every one of {int(row_sel.sum())} Δ values is NaN / inf; rescore with `curate score`")
-    kappa = None
-    ep_keep = None
-    kappa_episodes = None
-    if cfg.rule == "top":
-        kappa = top_fraction_threshold(delta[row_sel & finite], cfg.top)
-        keep = filter_weights(np.where(finite, delta, -np.inf), kappa).astype(bool)
-        weight = keep.astype(np.float32)
-    elif cfg.rule == "binary":
-        kappa = 0.0
-        keep = filter_weights(np.where(finite, delta, -np.inf), 0.0).astype(bool)
-        weight = keep.astype(np.float32)
-    elif cfg.rule == "awr":
-        weight = np.where(finite, awr_weights(np.where(finite, delta, 0.0), cfg.tau, cfg.clip), 1.0).astype(np.float32)
-        keep = np.ones(len(delta), bool)
-    else:  # episodes
-        qual = _episode_quality(qdir, q)
-        sel_eps = np.isin(q.dataset, names)
-        if cfg.min_quality is not None:
-            kappa_episodes = float(cfg.min_quality)
-        else:
-            kappa_episodes = top_fraction_threshold(qual[sel_eps], cfg.top)
-        ep_keep = np.isfinite(qual) & (qual >= kappa_episodes)
-        keep = ep_keep[q.row_ep]
-        weight = keep.astype(np.float32)
-    return finite, keep, weight, kappa, kappa_episodes
+    rule = make_rule(cfg)
+    if rule.uses_episode_quality:
+        return rule.decide(delta, row_sel, q.row_ep, _episode_quality(qdir, q), np.isin(q.dataset, names))
+    return rule.decide(delta, row_sel)
 
 
 def _honoured(mode: str, H: int, zero: int) -> dict:

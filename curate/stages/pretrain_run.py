@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Callable
 
 from .. import atomic
+from ..manifest import config_digest
 from ..stage import StageError
 from .train import _maybe_self_kill
 from .train_config import set_lr
@@ -29,8 +30,7 @@ from .train_io import (_optimizer_state, _optimizer_tensors, _truncate_log, load
 RUN_FILES = ("checkpoints", "latest.json", "log.jsonl", "log.csv", "loss.png", "_manifest.json")
 
 
-def config_hash(blob: dict) -> str:
-    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+config_hash = config_digest  # the one config hash (curate.manifest)
 
 
 def step_seed(seed: int, step: int, salt: str) -> int:

@@ -42,6 +42,7 @@ from typing import Any
 
 from .. import __version__, atomic
 from ..errors import FrameStoreError
+from ..recipe import section_defaults
 from ..textstore import file_sha256  # one file hash for checkpoints, catalogs, encoders
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker, split_evenly
 from .score_encoders import _load_text, _load_vae, check_text_spec, check_vae_spec  # noqa: F401
@@ -50,14 +51,7 @@ from .score_tables import (COLUMNS, TABLES, _schema, episode_tables, lerobot_fro
 
 log = logging.getLogger(__name__)
 
-DEFAULTS = {
-    "checkpoint": None, "vae": None, "text_encoder": None, "ingest": None,
-    "stride": 1, "steps": 1, "samples": 1, "seed": None, "batch_size": 8, "block": 8, "exact": None,
-    "clamp": False, "episodes_per_unit": 64, "gpus_per_actor": 0, "cpus_per_actor": 1, "max_actors": None,
-    "device": "auto", "datasets": None, "vae_mode": None,
-    "segments": {"smooth": 3, "flat_frac": 0.3, "min_len": 2, "min_drop": 0.05, "done_value": 0.9},
-    "success_value": 0.8,
-}
+DEFAULTS = section_defaults("score")  # recipe.schema.json $defs.score: the defaults, written once
 
 
 def score_config(recipe: dict) -> dict:

@@ -52,7 +52,7 @@ import sys
 import time
 from pathlib import Path
 
-from .. import atomic
+from .. import atomic, manifest as manifests
 from ..stage import StageError
 from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, _encode_dirs, build_model_config,  # noqa: F401
                            lr_at, model_config, seed_step, set_lr, train_config, train_config_hash, train_out_dir)
@@ -125,7 +125,6 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
             raise StageError(f"{enc_dir}: no encoded shards; run `curate ingest` (with encoding) first")
 
     # --- output folder, resume
-    man_path = out / "_manifest.json"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)  # checked and claimed by the caller (_claim_output)
         meta = _copy_encoders(enc_dirs, out)
@@ -163,10 +162,9 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     if rank == 0:
         _truncate_log(out / "log.jsonl", step)
         prior_files = (outputs.read_manifest(out) or {}).get("files") or ["_manifest.json"]
-        manifest = {"stage": "train", "config_hash": chash, "status": "running", "inputs": meta, "files": prior_files,
-                    "config": {"train": t_cfg, "model": m_cfg, "wvm_config": cfg.to_dict(), "world": world},
-                    "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resumed_from_step": step}
-        atomic.write_json(man_path, manifest)
+        manifests.write(out, manifests.started(
+            "train", chash, {"train": t_cfg, "model": m_cfg, "wvm_config": cfg.to_dict(), "world": world}, meta,
+            files=prior_files, resumed_from_step=step))
     if dist is not None:
         for p in model.parameters():  # identical start on every rank
             dist.broadcast(p.data, 0)
@@ -310,12 +308,9 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
         plot = write_csv_and_plot(out)
         rows = read_log(out / "log.jsonl")
         summary.update(final_loss=rows[-1]["loss"] if rows else None, plot=str(plot) if plot else None)
-        manifest = json.loads(man_path.read_text())
-        manifest.update(status="done", finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                        counts={"steps": step, "log_rows": len(rows)}, summary=summary)
-        if claim is not None:
-            manifest["files"] = claim.listing()
-        atomic.write_json(man_path, manifest)
+        manifests.write(out, manifests.finished(
+            manifests.read(out), "done", counts={"steps": step, "log_rows": len(rows)}, summary=summary,
+            files=claim.listing() if claim is not None else None))
     return summary
 
 

@@ -24,7 +24,6 @@ in-loop validation (``train.val_every``), torch.compile.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -32,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import atomic
+from .. import atomic, manifest as manifests
+from ..manifest import config_digest
 from ..stage import StageError
 
 
@@ -102,7 +102,7 @@ def _config_hash(recipe: dict) -> str:
     blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
             "encode": {k: (recipe.get("encode") or {}).get(k) for k in ("rewind_ratio", "plateau_ratio", "pools")},
             "text": {k: (recipe.get("model") or {}).get(k) for k in ("text", "text_path", "text_seed")}}
-    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return config_digest(blob)
 
 
 def sample_batch(episodes: list[dict], rng: np.random.Generator, B: int, L: int, rewind: float,
@@ -141,6 +141,21 @@ def _shift(x, max_shift: int, gen):
 
 
 def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
+    """``curate train`` for ``model.preset: cnn-baseline``: the output folder checked, locked and
+    claimed as for the WVM (:func:`curate.outputs.open_output`), then the loop (resumes)."""
+    from .. import outputs
+    from .train import TRAIN_OUTPUTS
+    from .train_config import train_config, train_out_dir
+    from .train_validation import _ingest_dir
+
+    if int(train_config(recipe)["workers"]) > 1:
+        raise StageError("model.preset cnn-baseline trains in one process (train.workers: 1)")
+    with outputs.open_output(train_out_dir(recipe), "train", guarded=[("ingest folder", _ingest_dir(recipe))],
+                             overwrite=overwrite, config_hash=_config_hash(recipe), owned=TRAIN_OUTPUTS) as claim:
+        return _run_cnn_training(recipe, quiet, claim)
+
+
+def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
@@ -151,20 +166,9 @@ def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False)
     from .train_validation import _ingest_dir
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
-    if int(t_cfg["workers"]) > 1:
-        raise StageError("model.preset cnn-baseline trains in one process (train.workers: 1)")
     out, seed, chash = train_out_dir(recipe), int(recipe.get("seed", 0)), _config_hash(recipe)
     if t_cfg["threads"]:
         torch.set_num_threads(int(t_cfg["threads"]))
-    out.mkdir(parents=True, exist_ok=True)
-    man_path = out / "_manifest.json"
-    if overwrite:
-        for p in ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", "loss.png", "encoders",
-                  "_manifest.json"):
-            q = out / p
-            shutil.rmtree(q) if q.is_dir() else (q.unlink() if q.exists() else None)
-    elif man_path.exists() and json.loads(man_path.read_text()).get("config_hash") != chash:
-        raise StageError(f"{out} holds training output of another configuration; pass --overwrite")
     t_load = time.monotonic()
     ingest = _ingest_dir(recipe)
     episodes = _episodes(recipe, ingest)
@@ -207,10 +211,9 @@ def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False)
                              ["preset"], "dir": str((out / "encoders" / "text_encoder").resolve())},
             "vae": None, "encoders_dir": "encoders"}
     _truncate_log(out / "log.jsonl", step)
-    atomic.write_json(man_path, {"stage": "train", "config_hash": chash, "status": "running", "inputs": meta,
-                                 "config": {"train": t_cfg, "model": m_cfg, "cnn_value_config": cfg.to_dict()},
-                                 "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                                 "resumed_from_step": step, "load_s": round(time.monotonic() - t_load, 2)})
+    manifests.write(out, manifests.started(
+        "train", chash, {"train": t_cfg, "model": m_cfg, "cnn_value_config": cfg.to_dict()}, meta,
+        files=claim.prior_files, resumed_from_step=step, load_s=round(time.monotonic() - t_load, 2)))
     B, L, total = int(t_cfg["batch_size"]), int(cfg.context), int(t_cfg["steps"])
     enc = recipe.get("encode") or {}
     rewind, plateau = float(enc.get("rewind_ratio", 0.5)), float(enc.get("plateau_ratio", 0.1))
@@ -275,8 +278,6 @@ def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False)
     rows = read_log(out / "log.jsonl")
     summary = {"steps": step, "seconds": time.monotonic() - t0, "final_loss": rows[-1]["loss"] if rows else None,
                "plot": str(plot) if plot else None, "episodes": len(episodes), "tasks": tkeys}
-    man = json.loads(man_path.read_text())
-    man.update(status="done", finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               counts={"steps": step, "log_rows": len(rows)}, summary=summary)
-    atomic.write_json(man_path, man)
+    manifests.write(out, manifests.finished(manifests.read(out), "done", counts={"steps": step, "log_rows": len(rows)},
+                                            summary=summary, files=claim.listing()))
     return summary

@@ -8,22 +8,15 @@ import json
 import math
 from pathlib import Path
 
+from ..manifest import config_digest
+from ..recipe import section_defaults
 from ..stage import StageError
 
-TRAIN_DEFAULTS = {
-    "steps": 1000, "batch_size": 32, "grad_accum": 1, "lr": 1e-4, "warmup_steps": 500,
-    "min_lr_ratio": 0.1, "betas": [0.9, 0.95], "weight_decay": 0.0, "grad_clip": 1.0,
-    "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2, "log_every": 1,
-    "workers": 1, "cpus_per_worker": 1, "use_gpu": None, "threads": None, "val_every": 0, "val_episodes": None,
-    "val_max_episodes": 16, "val_stride": 2, "bf16": None, "encode_dir": None, "ingest_dir": None,
-    "strategy": "ddp", "compile": False, "ema_decay": 0.0,
-}
-MODEL_DEFAULTS = {
-    "preset": "wvm-small", "head": "flow", "lam": 1.0, "prefix_p": 0.5, "prefix_keep_start": False, "prefix_noise": 0.0,
-    "video_init": None,
-    "freeze_video": False, "wan_dir": None, "tau_sampling": "uniform", "grad_checkpointing": False,
-    "attn_impl": "split", "arch": None,
-}
+TRAIN_DEFAULTS = section_defaults("train")  # recipe.schema.json $defs.train: the defaults, written once
+# the model keys a training run reads (and hashes); their defaults from $defs.model
+MODEL_DEFAULTS = {k: section_defaults("model")[k] for k in (
+    "preset", "head", "lam", "prefix_p", "prefix_keep_start", "prefix_noise", "video_init", "freeze_video", "wan_dir",
+    "tau_sampling", "grad_checkpointing", "attn_impl", "arch")}
 
 
 def train_config(recipe: dict) -> dict:
@@ -99,6 +92,6 @@ def train_config_hash(recipe: dict) -> str:
         hashes.append(json.loads(man.read_text()).get("config_hash") if man.exists() else None)
     blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
             "encode_config_hash": hashes[0] if len(hashes) == 1 else hashes}
-    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return config_digest(blob)
 
 
