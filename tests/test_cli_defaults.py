@@ -132,7 +132,10 @@ def test_stage_defaults_are_the_schema_defaults():
     from curate.stages.train_config import MODEL_DEFAULTS, TRAIN_DEFAULTS
 
     assert TRAIN_DEFAULTS == rcp.section_defaults("train") and ENCODE_DEFAULTS == rcp.section_defaults("encode")
+    from curate.stages.pretrain import VAE_DEFAULTS, VIDEO_DEFAULTS
+
     assert DEFAULTS == rcp.section_defaults("score")
+    assert {"vae": VAE_DEFAULTS, "video": VIDEO_DEFAULTS} == rcp.section_defaults("pretrain")
     m = rcp.section_defaults("model")
     assert all(MODEL_DEFAULTS[k] == m[k] for k in MODEL_DEFAULTS)
     f = FilterConfig()

@@ -42,22 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import atomic
+from ..recipe import section_defaults
 from ..stage import StageError
 from . import pretrain_run as R
 
-VAE_DEFAULTS = {
-    "enabled": True, "preset": "vae-small", "arch": None, "spatial_compression": 16, "steps": 1000, "batch_size": 16, "crop": 32,
-    "clip_frames": 5, "lr": 3e-3, "warmup_steps": 50, "min_lr_ratio": 0.1, "betas": [0.9, 0.95],
-    "weight_decay": 0.0, "grad_clip": 1.0, "motion_weight": 0.0, "latent_noise": 0.1, "latent_l2": 1e-3,
-    "checkpoint_every": 200, "keep_checkpoints": 2, "threads": None, "pools": ["train"], "max_episodes": None,
-    "ingest_dir": None,
-}
-VIDEO_DEFAULTS = {
-    "enabled": True, "steps": 2000, "batch_size": 32, "lr": 2e-3, "warmup_steps": 100, "min_lr_ratio": 0.1, "betas": [0.9, 0.95],
-    "weight_decay": 0.0, "grad_clip": 1.0, "shuffle_buffer": 2048, "checkpoint_every": 500, "keep_checkpoints": 2,
-    "threads": None, "window_stride": None, "rewind_ratio": 0.0, "plateau_ratio": 0.0, "pools": ["train"],
-    "init_dir": None, "encode_dir": None,
-}
+# recipe.schema.json $defs.pretrain: the defaults, written once
+VAE_DEFAULTS = section_defaults("pretrain")["vae"]
+VIDEO_DEFAULTS = section_defaults("pretrain")["video"]
 # not part of a run's identity: changing them continues (or re-plots) the same run
 _UNHASHED = ("enabled", "steps", "checkpoint_every", "keep_checkpoints", "threads")
 
