@@ -26,6 +26,11 @@ class CurateError(Exception):
         return (type(self), (self.what, self.file, self.why))
 
 
+class StageError(Exception):
+    """A problem that stops a stage before it does any work (bad output folder, …).
+    ``curate.stage`` re-exports it."""
+
+
 class CheckpointError(CurateError):
     """A model / encoder file that cannot be used (format, header, shapes, missing)."""
 
@@ -40,6 +45,56 @@ class FrameStoreError(CurateError):
 
 class ClusterUnreachable(CurateError):
     """``--address`` names a Ray cluster that does not answer in time."""
+
+
+# ---------------------------------------------------------------- bad source input
+# The error classes of the source readers (and of every module that reads a source's files:
+# video.py, paths.py, lerobot/meta.py). Every message names the file (or dataset) and the
+# problem; ``error_class`` in an ``errors.parquet`` row / a ``ListingError`` is the class name.
+# ``curate.sources.errors`` re-exports them.
+
+class SourceError(Exception):
+    """Base of every error a source reader raises on bad input."""
+
+
+class MissingMetadata(SourceError):
+    """A required metadata file (``meta/info.json``, ``tasks``, a manifest, ...) is missing."""
+
+
+class BadMetadata(SourceError):
+    """A metadata file exists but is malformed or inconsistent (bad JSON, wrong fps, missing feature, ...)."""
+
+
+class PathEscapes(SourceError):
+    """A path from metadata escapes the dataset root (``..``, absolute, or symlink outside)."""
+
+
+class MissingVideo(SourceError):
+    """The video file an episode points at does not exist."""
+
+
+class VideoDecodeError(SourceError):
+    """Container unreadable, truncated, zero frames, or decoding failed."""
+
+
+class LengthMismatch(SourceError):
+    """The metadata/parquet frame count and the video frame count disagree beyond tolerance."""
+
+
+class MissingInstruction(SourceError):
+    """No usable task/instruction text for an episode (absent, 'description unavailable', non-UTF-8)."""
+
+
+class EmptySource(SourceError):
+    """The source root exists but contains no episodes."""
+
+
+class DuplicateEpisode(BadMetadata):
+    """The metadata lists the same episode twice (the first listing is kept)."""
+
+
+class NonFiniteFeature(SourceError):
+    """A float feature of an episode (observation.state, action, ...) holds NaN or inf."""
 
 
 _OS_WHAT = {errno.EACCES: "permission denied", errno.EPERM: "permission denied",

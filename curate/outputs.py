@@ -18,7 +18,7 @@ One policy for every command that writes an output (ingest, encode, score throug
   host and process start time of the writer; a second run refuses, naming the holder; a lock whose
   process is gone (same host) is taken over.
 
-Every refusal is an :class:`OutputRefused` (a :class:`~curate.stage.StageError`: exit 2, one line
+Every refusal is an :class:`OutputRefused` (a :class:`~curate.errors.StageError`: exit 2, one line
 naming the folder and why).
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from typing import Iterable, Iterator
 
 from . import atomic
 from .paths import check_relative, is_within
-from .stage import StageError  # curate.stage imports this module lazily
+from .errors import StageError
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
-from curate.sources.errors import PathEscapes
+from curate.errors import PathEscapes
 
 __all__ = ["safe_join", "check_relative", "is_within", "resolve_inside", "walk_inside"]
 

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from . import __version__, atomic
+from .errors import StageError  # noqa: F401  (defined at the bottom floor; re-exported)
 from .progress import _PROGRESS, _Progress, progress_note, reset_progress  # noqa: F401
 
 log = logging.getLogger(__name__)
@@ -41,10 +42,6 @@ log = logging.getLogger(__name__)
 EXIT_OK = 0
 EXIT_USAGE = 2  # bad recipe / arguments (click's own usage code)
 EXIT_PARTIAL = 3  # the stage finished, but some units or items failed
-
-
-class StageError(Exception):
-    """A problem that stops a stage before it does any work (bad output folder, …)."""
 
 
 @dataclass

@@ -50,7 +50,7 @@ from typing import Iterator
 
 import numpy as np
 
-from curate.sources.errors import BadMetadata, LengthMismatch, VideoDecodeError
+from curate.errors import BadMetadata, LengthMismatch, VideoDecodeError
 
 __all__ = [
     "Frame", "VideoInfo", "resample_indices", "n_target_frames", "target_source_index",
@@ -91,7 +91,9 @@ class VideoInfo:
     width: int
     height: int
     duration: float | None  # seconds
-    codec: str
+    codec: str  # the decoder's name (``libdav1d``, ``h264``, ...)
+    pix_fmt: str = "yuv420p"
+    start: float = 0.0  # the stream's start time (s); LeRobot references need 0
 
 
 # ----------------------------------------------------------------------------- pure
@@ -182,7 +184,8 @@ def _stream_fps(stream) -> float | None:
 
 
 def probe_video(path: str | os.PathLike) -> VideoInfo:
-    """Container header facts only (no decoding): fps, frame count, size, duration, codec."""
+    """Container header facts only (no decoding): fps, frame count, size, duration, codec, pixel
+    format, start time. The one video probe of curate (readers, the writer, the cut)."""
     path = os.fspath(path)
     container = _open(path)
     try:
@@ -192,8 +195,10 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
             dur = float(s.duration * s.time_base)
         elif container.duration is not None:
             dur = container.duration / 1_000_000
-        return VideoInfo(fps=_stream_fps(s), n_frames=(s.frames or None), width=s.codec_context.width,
-                         height=s.codec_context.height, duration=dur, codec=s.codec_context.name)
+        start = float(s.start_time * s.time_base) if s.start_time is not None and s.time_base else 0.0
+        cc = s.codec_context
+        return VideoInfo(fps=_stream_fps(s), n_frames=(s.frames or None), width=cc.width, height=cc.height,
+                         duration=dur, codec=cc.name, pix_fmt=cc.pix_fmt or "yuv420p", start=start)
     finally:
         container.close()
 

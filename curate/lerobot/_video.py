@@ -1,4 +1,5 @@
-"""Minimal PyAV helpers for the LeRobot writer and the bench baselines.
+"""Minimal PyAV helpers for the LeRobot writer and the bench baselines (probing is
+:func:`curate.video.probe_video`'s).
 
 Encoding: one episode at a time into an in-memory MP4 (fresh encoder, so every
 episode starts on a keyframe), then its packets are remuxed into the open output
@@ -103,19 +104,6 @@ class Mp4Concat:
         if self._out is not None:
             self._out.close()
             self._out = None
-
-
-def probe(path: str | Path) -> dict:
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        cc = s.codec_context
-        name = (cc.codec.name if cc is not None else "") or ""
-        codec = "av1" if "av1" in name or "dav1d" in name else ("h264" if "264" in name else name)
-        return {"codec": codec,
-                "height": cc.height, "width": cc.width,
-                "pix_fmt": cc.pix_fmt or "yuv420p",
-                "fps": float(s.average_rate) if s.average_rate else None,
-                "frames": s.frames}
 
 
 def decode_frames(path: str | Path, from_timestamp: float = 0.0, to_timestamp: float | None = None,

@@ -1,4 +1,4 @@
-"""What the cut modules share: the LeRobot v3.0 layout names (one definition, from :mod:`.writer`),
+"""What the cut modules share: the LeRobot v3.0 layout names (one definition, from :mod:`.layout`),
 the stats / quantile constants, :class:`CutError` and :func:`expand_segments`. Split out of :mod:`.cut`,
 which re-exports it."""
 from __future__ import annotations
@@ -6,12 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 # one definition of the v3.0 layout, shared with the encoding writer
-from .writer import (CODEBASE_VERSION, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH, QUANTILES, STAT_KEYS,  # noqa: F401
+from .layout import (CODEBASE_VERSION, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH, QUANTILES, STAT_KEYS,  # noqa: F401
                      VIDEO_PATH)
+from .stats import QKEYS  # noqa: F401
 
 DEFAULT_COLUMNS = tuple(DEFAULT_FEATURES)
-
-QKEYS = STAT_KEYS[5:]
 QUANTILE_ROWS = 256  # per-episode quantiles from at most this many evenly spaced frames
 EPISODE_QUANTILE_BUDGET = 20_000_000  # per-episode quantiles only while sampled rows x dims stay below
 GLOBAL_QUANTILE_ROWS = 1_000_000  # stats.json quantiles: exact up to this many kept frames, else strided

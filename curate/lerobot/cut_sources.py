@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -14,7 +13,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from . import meta
 from .cut_common import DEFAULT_COLUMNS, QKEYS, STAT_KEYS, CutError
+from .layout import chunk_file as _chunk_file
+from .meta_writer import link_or_copy, video_feature  # noqa: F401  (link_or_copy: re-exported)
 
 
 # ============================================================================ files
@@ -27,30 +29,12 @@ def source_file(root: str, rel: str, resolved_root: str | None = None) -> str:
     """The real path of ``root/rel``, the only form in which a source file is read, linked or
     copied; :class:`SourceEscape` when it resolves outside the source root."""
     from ..paths import safe_join
-    from ..sources.errors import PathEscapes
+    from ..errors import PathEscapes
 
     try:
         return os.path.realpath(safe_join(root, rel, resolved_root=resolved_root))
     except PathEscapes as e:
         raise SourceEscape(f"{e}; curate never reads, links or copies a file from outside a dataset root") from None
-
-
-def link_or_copy(src: str | os.PathLike, dst: str | os.PathLike, allow_link: bool = True) -> str:
-    """Hard-link ``src`` to ``dst``; copy where the filesystem refuses. Returns 'linked'/'copied'."""
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if allow_link:
-        try:
-            os.link(src, dst)
-            return "linked"
-        except OSError:
-            pass
-    shutil.copyfile(src, dst)
-    return "copied"
-
-
-def _chunk_file(i, chunks_size: int):
-    return i // chunks_size, i % chunks_size
 
 
 # ============================================================================ sources
@@ -142,8 +126,6 @@ def _video_stats_from_table(t: pa.Table, key: str) -> dict[str, np.ndarray] | No
 
 
 def _task_names(root: str, info: dict) -> np.ndarray | None:
-    from . import meta
-
     try:
         t, errs = meta.read_tasks(root, info)
     except Exception:
@@ -157,8 +139,6 @@ def _task_names(root: str, info: dict) -> np.ndarray | None:
 
 
 def open_lerobot(root: str, name: str | None = None) -> CutSource:
-    from . import meta
-
     info = meta.read_info(root)
     v = meta.codebase_version(info)
     if v == "v3.0":
@@ -175,16 +155,8 @@ def _fps_int(fps, where: str) -> int:
 
 
 def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
-    from . import meta
-
     keys = meta.video_keys(info)
-    tabs = []
-    for f in meta.episode_files_v30(root):
-        names = pq.read_schema(f).names
-        cols = [c for c in names if not c.startswith("stats/") or any(c.startswith(f"stats/{k}/") for k in keys)]
-        tabs.append(pq.read_table(f, columns=cols))
-    ep = pa.concat_tables(tabs, promote_options="default")
-    ep = ep.sort_by("episode_index")
+    ep = meta.episodes_table_v30(root, stats_keys=keys)
     n = ep.num_rows
     ep_index = ep.column("episode_index").to_numpy().astype(np.int64)
     length = ep.column("length").to_numpy().astype(np.int64)
@@ -284,8 +256,6 @@ def _open_v30(root: str, info: dict, name: str | None) -> CutSource:
 
 
 def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
-    from . import meta
-
     rows = []
     for n, obj in meta.read_episodes_v21(root):
         if isinstance(obj, Exception):
@@ -353,17 +323,13 @@ def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
 
 
 def probe_video_file(path: str) -> dict:
-    """Codec, pix_fmt, size, fps, frame count and start time of a video file (PyAV)."""
-    import av
+    """Codec, pix_fmt, size, fps, frame count and start time of a video file, as a dict
+    (:func:`curate.video.probe_video`)."""
+    from ..video import probe_video
 
-    with av.open(path) as c:
-        s = c.streams.video[0]
-        fps = float(s.average_rate) if s.average_rate else None
-        start = float(s.start_time * s.time_base) if s.start_time is not None and s.time_base else 0.0
-        n = s.frames or None
-        return {"codec": s.codec_context.name, "pix_fmt": s.codec_context.pix_fmt or "yuv420p",
-                "width": s.codec_context.width, "height": s.codec_context.height, "fps": fps,
-                "frames": n, "start": start}
+    vi = probe_video(path)
+    return {"codec": vi.codec, "pix_fmt": vi.pix_fmt, "width": vi.width, "height": vi.height, "fps": vi.fps,
+            "frames": vi.n_frames, "start": vi.start}
 
 
 def video_source(name: str, family: str, root: str, episodes: list[dict],
@@ -395,10 +361,7 @@ def video_source(name: str, family: str, root: str, episodes: list[dict],
                            "timestamps to frame numbers from 0, so it cannot be referenced without re-muxing")
     w, h = sizes[0]
     p0 = probes[0]
-    feature = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-               "info": {"video.height": h, "video.width": w, "video.codec": p0["codec"],
-                        "video.pix_fmt": p0["pix_fmt"], "video.is_depth_map": False, "video.fps": fps,
-                        "video.channels": 3, "has_audio": False}}
+    feature = video_feature(h, w, p0["codec"], p0["pix_fmt"], fps)
     n = len(episodes)
     vk = VideoKey(video_key, feature, [source_file(root, e["video_path"]) for e in episodes],
                   np.arange(n), np.zeros(n), None)

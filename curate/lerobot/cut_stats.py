@@ -1,5 +1,5 @@
 """Segment stats for a cut: per-segment min/max/mean/std/count and quantiles, the global quantiles,
-closed-form stats of index-like columns, lerobot-style aggregation, and decoded video stats.
+closed-form stats of index-like columns and decoded video stats (the aggregation is :func:`.stats.aggregate`).
 Split out of :mod:`.cut`, which re-exports it."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow as pa
 
 from .cut_common import GLOBAL_QUANTILE_ROWS, QKEYS, QUANTILE_ROWS, QUANTILES, VIDEO_STAT_FRAMES, CutError, expand_segments
-from .writer import fill_non_finite
+from .stats import aggregate, fill_non_finite  # noqa: F401  (aggregate: re-exported)
 
 
 def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: np.ndarray,
@@ -80,21 +80,6 @@ def _closed_form_stats(lengths: np.ndarray, offset: np.ndarray, scale: float) ->
     return out
 
 
-def aggregate(stats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """lerobot-style aggregation of per-episode stats arrays [S, ...] into one."""
-    cnt = stats["count"].reshape(-1).astype(np.float64)
-    tot = cnt.sum()
-    w = (cnt / tot).reshape((-1,) + (1,) * (stats["mean"].ndim - 1))
-    mean = (stats["mean"] * w).sum(0)
-    var = ((stats["std"] ** 2 + (stats["mean"] - mean) ** 2) * w).sum(0)
-    out = {"min": stats["min"].min(0), "max": stats["max"].max(0), "mean": mean, "std": np.sqrt(np.maximum(var, 0)),
-           "count": np.array([int(tot)], np.int64)}
-    for qk in QKEYS:
-        if qk in stats:
-            out[qk] = (stats[qk] * w).sum(0)
-    return out
-
-
 def _column_matrix(col: pa.ChunkedArray | pa.Array, shape: list[int], n: int) -> np.ndarray:
     if isinstance(col, pa.ChunkedArray):
         col = col.combine_chunks()
@@ -109,7 +94,7 @@ def _decode_video_stats(path: str, from_ts: np.ndarray, lengths: np.ndarray, fps
     """Per-segment image stats from up to VIDEO_STAT_FRAMES evenly spaced frames (PyAV, one pass)."""
     import av
 
-    from .writer import image_stats
+    from .stats import image_stats
 
     want: dict[int, list[int]] = {}
     for s, (f0, n) in enumerate(zip(from_ts, lengths)):
@@ -136,6 +121,3 @@ def _decode_video_stats(path: str, from_ts: np.ndarray, lengths: np.ndarray, fps
         per.append(image_stats(np.stack(frames[s])))
     out = {k: np.stack([p[k] for p in per]) for k in ("min", "max", "mean", "std") + QKEYS}
     return out
-
-
-# ============================================================================ writing

@@ -3,7 +3,6 @@ video entries pointing into the source files, ``meta/`` and the sidecars — and
 :class:`CutResult`. Split out of :mod:`.cut`, which re-exports it."""
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -14,53 +13,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .cut_common import (CODEBASE_VERSION, DATA_PATH, DEFAULT_COLUMNS, DEFAULT_FEATURES, EPISODE_QUANTILE_BUDGET,
-                         EPISODES_PATH, NUMERIC, QKEYS, QUANTILE_ROWS, STAT_KEYS, VIDEO_PATH, CutError, expand_segments)
-from .cut_sources import CutSource, _chunk_file, link_or_copy
-from .cut_stats import (_closed_form_stats, _column_matrix, _decode_video_stats, _global_quantiles, _segment_stats,
-                        aggregate)
+from .cut_common import (DATA_PATH, DEFAULT_COLUMNS, DEFAULT_FEATURES, EPISODE_QUANTILE_BUDGET, NUMERIC, QKEYS,
+                         QUANTILE_ROWS, VIDEO_PATH, CutError, expand_segments)
+from .cut_sources import CutSource
+from .cut_stats import _closed_form_stats, _column_matrix, _decode_video_stats, _global_quantiles, _segment_stats
+from .layout import ARROW as _ARROW, arrow_type, chunk_file as _chunk_file, hf_feature as _hf_feature  # noqa: F401
+from .meta_writer import (_list_array, hf_metadata, link_or_copy, write_episodes, write_info,  # noqa: F401
+                          write_stats, write_tasks)
 from .sidecars import write_sidecars  # stamped with the finished dataset's identity
-from .writer import stats_json as strict_stats_json
-
-
-def _hf_feature(ft: dict) -> dict:
-    shape = list(ft["shape"])
-    if shape == [1]:
-        return {"dtype": ft["dtype"], "_type": "Value"}
-    inner: dict = {"dtype": ft["dtype"], "_type": "Value"}
-    for s in reversed(shape):
-        inner = {"feature": inner, "length": s, "_type": "List"}
-    return inner
-
-
-_ARROW = {"float16": pa.float16(), "float32": pa.float32(), "float64": pa.float64(), "int8": pa.int8(),
-          "int16": pa.int16(), "int32": pa.int32(), "int64": pa.int64(), "uint8": pa.uint8(), "bool": pa.bool_(),
-          "string": pa.string()}
+from .stats import aggregate
+from .stats import stats_json as strict_stats_json  # noqa: F401
 
 
 def _arrow_type(ft: dict) -> pa.DataType:
-    t = _ARROW.get(ft["dtype"], pa.float32())
-    shape = list(ft["shape"])
-    if shape == [1]:
-        return t
-    for s in reversed(shape):
-        t = pa.list_(t, s)
-    return t
-
-
-def _list_array(values: np.ndarray) -> pa.Array:
-    """[S, a, b, ...] numpy -> nested pa.list_ arrays (variable-size lists, as lerobot writes)."""
-    values = np.asarray(values)
-    S = values.shape[0]
-    inner_shape = values.shape[1:]
-    arr: pa.Array = pa.array(values.reshape(-1))
-    n = arr.__len__()
-    for size in reversed(inner_shape):
-        n_lists = n // size
-        arr = pa.ListArray.from_arrays(pa.array(np.arange(0, n + 1, size, dtype=np.int32)), arr)
-        n = n_lists
-    assert n == S
-    return arr
+    """A cut keeps an unknown dtype's column as it is: float32 only as the type it tries to cast to."""
+    return arrow_type(ft, fallback=pa.float32())
 
 
 @dataclass
@@ -201,12 +168,7 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         cols.append(default[k])
         fields.append(pa.field(k, default[k].type))
     all_feats = {**feats, **DEFAULT_FEATURES}
-    if src.hf_schema_metadata is not None:
-        hf = src.hf_schema_metadata
-    else:
-        hff = {k: _hf_feature(v) for k, v in all_feats.items()}
-        fp = hashlib.sha256(json.dumps(hff, sort_keys=True).encode()).hexdigest()[:16]
-        hf = json.dumps({"info": {"features": hff}, "fingerprint": fp}).encode()
+    hf = src.hf_schema_metadata if src.hf_schema_metadata is not None else hf_metadata(all_feats)
     schema = pa.schema(fields, metadata={b"huggingface": hf})
     table = pa.Table.from_arrays(cols, schema=schema)
     lap("read_rows")
@@ -330,30 +292,8 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
             stats_per[k][s] = np.round(stats_per[k][s]).astype(np.int64)
     lap("episode_stats")
     order_keys = [v.key for v in src.videos] + [k for k in all_feats if k in stats_per]
-    for k in order_keys:
-        st = stats_per[k]
-        for s in STAT_KEYS:
-            if s in st:
-                ep_cols[f"stats/{k}/{s}"] = _list_array(st[s])
-    ep_cols["meta/episodes/chunk_index"] = pa.array(np.zeros(S, np.int64))
-    ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(S, np.int64))
-    ep_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table(ep_cols), ep_path, compression="snappy", use_dictionary=False)
-
-    # ---- tasks.parquet (task string as the pandas index, like lerobot writes it)
-    tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
-                   "__index_level_0__": pa.array(tasks, pa.large_string())})
-    pandas_md = {"index_columns": ["__index_level_0__"], "column_indexes": [{"name": None, "field_name": None,
-                 "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
-                 "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                              "numpy_type": "int64", "metadata": None},
-                             {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
-                              "numpy_type": "object", "metadata": None}],
-                 "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
-                 "pandas_version": "2.2.3"}
-    pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_md).encode()}),
-                   root / "meta" / "tasks.parquet")
+    write_episodes(root, ep_cols, {k: stats_per[k] for k in order_keys})
+    write_tasks(root, tasks)
 
     # ---- stats.json
     stats_json = {}
@@ -364,7 +304,7 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         if k in feats and feats[k]["dtype"].startswith(("int", "uint")) or k in DEFAULT_COLUMNS[1:]:
             agg["min"], agg["max"] = agg["min"].astype(np.int64), agg["max"].astype(np.int64)
         stats_json[k] = {s: np.asarray(v).tolist() for s, v in agg.items()}
-    (root / "meta" / "stats.json").write_text(strict_stats_json(stats_json))
+    write_stats(root, stats_json)
 
     # ---- info.json
     features_json.update({k: {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v.get("names")}
@@ -374,13 +314,10 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         if k in src_feats and src_feats[k].get("dtype") == all_feats[k]["dtype"]:
             features_json[k] = {kk: vv for kk, vv in src_feats[k].items()}
     order = [v.key for v in src.videos] + list(feats) + list(DEFAULT_COLUMNS)
-    features_json = {k: features_json[k] for k in order}
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": src.robot_type, "total_episodes": S,
-            "total_frames": M, "total_tasks": len(tasks), "chunks_size": chunks_size,
-            "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
-            "fps": fps, "splits": {"train": f"0:{S}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if src.videos else None, "features": features_json}
-    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    write_info(root, robot_type=src.robot_type, total_episodes=S, total_frames=M, total_tasks=len(tasks),
+               chunks_size=chunks_size, data_files_size_in_mb=data_files_size_in_mb,
+               video_files_size_in_mb=video_files_size_in_mb, fps=fps,
+               features={k: features_json[k] for k in order})
 
     lap("meta")
     for fut in pending:

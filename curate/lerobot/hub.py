@@ -12,7 +12,7 @@ import re
 import shutil
 from pathlib import Path
 
-from ..stage import StageError
+from ..errors import StageError
 
 REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 PREFIX = "lerobot:"
@@ -55,7 +55,7 @@ def resolve(path_or_repo: str) -> str:
 def _copy_tree(src: Path, dst: Path) -> None:
     """data/ and videos/ hard-linked (copied where refused), everything else copied: an edit of the
     published copy's metadata never reaches the original."""
-    from .cut import link_or_copy
+    from .meta_writer import link_or_copy
 
     for dirpath, _, files in os.walk(src):
         rel = Path(dirpath).relative_to(src)

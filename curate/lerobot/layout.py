@@ -1,5 +1,6 @@
 """LeRobot codebase v3.0 layout: path templates, stat keys, the default per-frame features, and the
-feature -> Arrow / Hugging Face dtype descriptions shared by the encoding writer and the cut writer."""
+feature -> Arrow / Hugging Face dtype descriptions shared by the encoding writer and the cut writer
+(the files of ``meta/`` are written by :mod:`.meta_writer`)."""
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -19,24 +20,37 @@ DEFAULT_FEATURES = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
-_ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "int32": pa.int32(),
-          "bool": pa.bool_(), "int8": pa.int8(), "int16": pa.int16(), "uint8": pa.uint8()}
+ARROW = {"float16": pa.float16(), "float32": pa.float32(), "float64": pa.float64(), "int8": pa.int8(),
+         "int16": pa.int16(), "int32": pa.int32(), "int64": pa.int64(), "uint8": pa.uint8(), "bool": pa.bool_(),
+         "string": pa.string()}
 
 
-def _chunk_file(i: int, chunks_size: int) -> tuple[int, int]:
+def chunk_file(i, chunks_size: int):
+    """File number ``i`` -> (chunk_index, file_index) with ``chunks_size`` files per chunk folder."""
     return i // chunks_size, i % chunks_size
 
 
-def _hf_feature(ft: Mapping[str, Any]) -> dict:
+def hf_feature(ft: Mapping[str, Any]) -> dict:
+    """The Hugging Face ``datasets`` description of a feature: ``Value`` for shape [1], a
+    fixed-length ``List`` for 1-D shapes (as lerobot 0.4.4 writes them); higher shapes nest
+    ``List``s (lerobot writes ``Array2D``…``Array5D`` there; :class:`~.writer.LeRobotV3Writer`
+    refuses them, the cut meets them only in v2.1 sources)."""
     shape = list(ft["shape"])
     if shape == [1]:
         return {"dtype": ft["dtype"], "_type": "Value"}
-    if len(shape) == 1:
-        return {"feature": {"dtype": ft["dtype"], "_type": "Value"}, "length": shape[0], "_type": "List"}
-    raise ValueError(f"only scalar or 1-D features are supported, got shape {shape}")
+    inner: dict = {"dtype": ft["dtype"], "_type": "Value"}
+    for s in reversed(shape):
+        inner = {"feature": inner, "length": s, "_type": "List"}
+    return inner
 
 
-def _arrow_type(ft: Mapping[str, Any]) -> pa.DataType:
-    base = _ARROW[ft["dtype"]]
+def arrow_type(ft: Mapping[str, Any], fallback: pa.DataType | None = None) -> pa.DataType:
+    """Arrow type of a feature's column: the scalar type, nested in fixed-size lists per
+    dimension. An unknown dtype is a KeyError, or ``fallback`` when given."""
+    t = ARROW[ft["dtype"]] if fallback is None else ARROW.get(ft["dtype"], fallback)
     shape = list(ft["shape"])
-    return base if shape == [1] else pa.list_(base, shape[0])
+    if shape == [1]:
+        return t
+    for s in reversed(shape):
+        t = pa.list_(t, s)
+    return t

@@ -30,11 +30,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from curate.paths import safe_join
-from curate.sources.errors import BadMetadata, MissingInstruction, MissingMetadata
+from curate.errors import BadMetadata, MissingInstruction, MissingMetadata
 
 __all__ = [
     "read_info", "codebase_version", "video_keys", "choose_camera", "split_ranges", "split_of",
-    "iter_jsonl", "read_tasks", "read_episodes_v30", "episode_files_v30", "read_episodes_v21",
+    "iter_jsonl", "read_tasks", "read_episodes_v30", "episode_files_v30", "episodes_table_v30", "read_episodes_v21",
     "format_path", "read_episode_rows", "V30_EPISODE_BASE_COLUMNS",
 ]
 
@@ -231,6 +231,18 @@ def read_episodes_v30(root: str | os.PathLike, info: dict, *, video_keys_: list[
             cols += [c for c in names if c not in cols and not c.startswith(("stats/", "videos/", "meta/", "data/"))
                      and c not in V30_EPISODE_BASE_COLUMNS]
         yield f, pq.read_table(f, columns=cols)
+
+
+def episodes_table_v30(root: str | os.PathLike, stats_keys: list[str] | tuple[str, ...] = ()) -> pa.Table:
+    """Every episodes parquet of a v3.0 dataset as one table sorted by ``episode_index``:
+    all columns but ``stats/*``, except the ``stats/{key}/*`` of ``stats_keys`` (e.g. the video
+    keys whose per-episode stats a cut carries over)."""
+    tabs = []
+    for f in episode_files_v30(root):
+        names = pq.read_schema(f).names
+        cols = [c for c in names if not c.startswith("stats/") or any(c.startswith(f"stats/{k}/") for k in stats_keys)]
+        tabs.append(pq.read_table(f, columns=cols))
+    return pa.concat_tables(tabs, promote_options="default").sort_by("episode_index")
 
 
 def read_episodes_v21(root: str | os.PathLike) -> Iterator[tuple[int, dict | Exception]]:

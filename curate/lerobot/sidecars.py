@@ -146,6 +146,6 @@ def write_sidecars(root: Path, index: np.ndarray, episode_index: np.ndarray, fra
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
-    from .cut import link_or_copy
+    from .meta_writer import link_or_copy
 
     link_or_copy(src, dst)

@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 
-from .layout import QUANTILES
+from .layout import QUANTILES, STAT_KEYS
+
+QKEYS = STAT_KEYS[5:]
 
 MAX_IMAGE_STAT_FRAMES = 100  # per-episode frames sampled for image stats (lerobot samples too)
 
@@ -102,28 +104,36 @@ def image_stats(frames: np.ndarray) -> dict:
     return out
 
 
+def aggregate(stats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """lerobot-style aggregation of one feature's per-episode stats arrays [S, ...] into one:
+    count-weighted mean, pooled variance, min/max, count-weighted average of the quantiles."""
+    cnt = stats["count"].reshape(-1).astype(np.float64)
+    tot = cnt.sum()
+    w = (cnt / tot).reshape((-1,) + (1,) * (stats["mean"].ndim - 1))
+    mean = (stats["mean"] * w).sum(0)
+    var = ((stats["std"] ** 2 + (stats["mean"] - mean) ** 2) * w).sum(0)
+    out = {"min": stats["min"].min(0), "max": stats["max"].max(0), "mean": mean, "std": np.sqrt(np.maximum(var, 0)),
+           "count": np.array([int(tot)], np.int64)}
+    for qk in QKEYS:
+        if qk in stats:
+            out[qk] = (stats[qk] * w).sum(0)
+    return out
+
+
+def stack_episode_stats(stats_list: list[dict], key: str) -> dict[str, np.ndarray]:
+    """One feature's stats of the episodes that have it, stacked [S, ...]: min/max as they are,
+    count int64, the rest float64; a quantile only where every episode has it."""
+    ss = [s[key] for s in stats_list if key in s]
+    out = {"min": np.stack([np.asarray(s["min"]) for s in ss]), "max": np.stack([np.asarray(s["max"]) for s in ss]),
+           "count": np.stack([np.asarray(s["count"], np.int64).reshape(-1)[:1] for s in ss])}
+    for k in ("mean", "std") + QKEYS:
+        if all(k in s for s in ss):
+            out[k] = np.stack([np.asarray(s[k], np.float64) for s in ss])
+    return out
+
+
 def aggregate_stats(stats_list: list[dict]) -> dict:
-    """Combine per-episode stats: count-weighted mean, pooled variance, min/max,
-    count-weighted average of the quantiles (as lerobot aggregates them)."""
+    """Combine per-episode stats (a list of {feature: {stat: array}}) with :func:`aggregate`."""
     keys = sorted({k for s in stats_list for k in s}, key=lambda k: list(stats_list[0]).index(k)
                   if k in stats_list[0] else 10**6)
-    out = {}
-    for k in keys:
-        ss = [s[k] for s in stats_list if k in s]
-        cnt = np.array([float(np.asarray(s["count"]).reshape(-1)[0]) for s in ss])
-        w = cnt / cnt.sum()
-        means = np.stack([np.asarray(s["mean"], np.float64) for s in ss])
-        var = np.stack([np.asarray(s["std"], np.float64) ** 2 for s in ss])
-        bshape = (-1,) + (1,) * (means.ndim - 1)
-        wb = w.reshape(bshape)
-        mean = (means * wb).sum(0)
-        tot_var = ((var + (means - mean) ** 2) * wb).sum(0)
-        agg = {"min": np.min(np.stack([np.asarray(s["min"]) for s in ss]), axis=0),
-               "max": np.max(np.stack([np.asarray(s["max"]) for s in ss]), axis=0),
-               "mean": mean, "std": np.sqrt(np.maximum(tot_var, 0.0)),
-               "count": np.array([int(cnt.sum())], dtype=np.int64)}
-        for q in ("q01", "q10", "q50", "q90", "q99"):
-            if all(q in s for s in ss):
-                agg[q] = (np.stack([np.asarray(s[q], np.float64) for s in ss]) * wb).sum(0)
-        out[k] = agg
-    return out
+    return {k: aggregate(stack_episode_stats(stats_list, k)) for k in keys}

@@ -31,8 +31,6 @@ The layout constants live in :mod:`.layout`, the stats in :mod:`.stats` (re-expo
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import shutil
 import uuid
@@ -44,9 +42,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..video import probe_video
 from . import _video
-from .layout import (_ARROW, CODEBASE_VERSION, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH,  # noqa: F401
-                     QUANTILES, STAT_KEYS, VIDEO_PATH, _arrow_type, _chunk_file, _hf_feature)
+from .layout import (ARROW, CODEBASE_VERSION, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH,  # noqa: F401
+                     QUANTILES, STAT_KEYS, VIDEO_PATH, arrow_type, chunk_file, hf_feature)
+from .meta_writer import (codec_label, hf_metadata, link_or_copy, video_feature, write_episodes, write_info,
+                          write_stats, write_tasks)
 from .stats import (MAX_IMAGE_STAT_FRAMES, _hist_quantiles, aggregate_stats, feature_stats,  # noqa: F401
                     fill_non_finite, image_stats, stats_json)
 
@@ -57,16 +58,6 @@ class VideoRef:
     path: str | os.PathLike
     from_timestamp: float
     to_timestamp: float
-
-
-def _link_or_copy(src: Path, dst: Path) -> str:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)
-        return "linked"
-    except OSError:
-        shutil.copyfile(src, dst)
-        return "copied"
 
 
 class LeRobotV3Writer:
@@ -92,6 +83,8 @@ class LeRobotV3Writer:
                 raise ValueError(f"feature names must not contain '/': {k!r}")
             if k in DEFAULT_FEATURES:
                 raise ValueError(f"{k!r} is added by the writer; do not pass it")
+            if len(list(features[k]["shape"])) > 1:
+                raise ValueError(f"only scalar or 1-D features are supported, got shape {list(features[k]['shape'])}")
         self.user_features = {k: {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v.get("names")}
                               for k, v in features.items()}
         self.video_keys = {k: (int(h), int(w)) for k, (h, w) in (video_keys or {}).items()}
@@ -125,11 +118,8 @@ class LeRobotV3Writer:
 
     # ------------------------------------------------------------------ schema
     def _make_schema(self) -> pa.Schema:
-        fields = [pa.field(k, _arrow_type(v)) for k, v in self.data_features.items()]
-        hf = {k: _hf_feature(v) for k, v in self.data_features.items()}
-        fp = hashlib.sha256(json.dumps(hf, sort_keys=True).encode()).hexdigest()[:16]
-        meta = {"huggingface": json.dumps({"info": {"features": hf}, "fingerprint": fp})}
-        return pa.schema(fields, metadata=meta)
+        fields = [pa.field(k, arrow_type(v)) for k, v in self.data_features.items()]
+        return pa.schema(fields, metadata={b"huggingface": hf_metadata(self.data_features)})
 
     # ------------------------------------------------------------------ episodes
     def add_episode(self, task: str, data: Mapping[str, np.ndarray],
@@ -186,7 +176,7 @@ class LeRobotV3Writer:
                 fidx, frm, to = self._add_encoded(key, frames)
                 stats[key] = (image_stats(frames) if not (video_stats and key in video_stats)
                               else {s: np.asarray(video_stats[key][s]) for s in STAT_KEYS})
-            c, f = _chunk_file(fidx, self.chunks_size)
+            c, f = chunk_file(fidx, self.chunks_size)
             vrow[f"videos/{key}/chunk_index"] = c
             vrow[f"videos/{key}/file_index"] = f
             vrow[f"videos/{key}/from_timestamp"] = float(frm)
@@ -198,11 +188,11 @@ class LeRobotV3Writer:
             arr = np.asarray(data[k], dtype=ft["dtype"])
             if list(ft["shape"]) == [1]:
                 arr = arr.reshape(n)
-                cols[k] = pa.array(arr, type=_ARROW[ft["dtype"]])
+                cols[k] = pa.array(arr, type=ARROW[ft["dtype"]])
                 stats[k] = feature_stats(arr.reshape(n, 1), keep_int=ft["dtype"].startswith("int"))
             else:
                 arr = arr.reshape(n, ft["shape"][0])
-                cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1), type=_ARROW[ft["dtype"]]),
+                cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1), type=ARROW[ft["dtype"]]),
                                                             ft["shape"][0])
                 stats[k] = feature_stats(arr, keep_int=ft["dtype"].startswith("int"))
         fi = np.arange(n, dtype=np.int64)
@@ -214,7 +204,7 @@ class LeRobotV3Writer:
             stats[k] = feature_stats(arr.reshape(n, 1), keep_int=arr.dtype == np.int64)
         table = pa.Table.from_arrays([cols[k] for k in self.data_features], schema=self._schema)
         didx = self._write_data(table)
-        c, f = _chunk_file(didx, self.chunks_size)
+        c, f = chunk_file(didx, self.chunks_size)
         row.update({"data/chunk_index": c, "data/file_index": f,
                     "dataset_from_index": self.total_frames, "dataset_to_index": self.total_frames + n})
         row.update(vrow)
@@ -225,7 +215,7 @@ class LeRobotV3Writer:
 
     def _write_data(self, table: pa.Table) -> int:
         if self._data_writer is None:
-            c, f = _chunk_file(self._data_idx, self.chunks_size)
+            c, f = chunk_file(self._data_idx, self.chunks_size)
             p = self.tmp / DATA_PATH.format(chunk_index=c, file_index=f)
             p.parent.mkdir(parents=True, exist_ok=True)
             self._data_writer = pq.ParquetWriter(p, self._schema, compression="snappy")
@@ -240,7 +230,7 @@ class LeRobotV3Writer:
         return idx
 
     def _video_path(self, key: str, fidx: int) -> Path:
-        c, f = _chunk_file(fidx, self.chunks_size)
+        c, f = chunk_file(fidx, self.chunks_size)
         return self.tmp / VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f)
 
     def _add_encoded(self, key: str, frames: np.ndarray) -> tuple[int, float, float]:
@@ -277,7 +267,7 @@ class LeRobotV3Writer:
         if lk not in self._vid_linked:
             fidx = self._vid_next_idx[key]
             self._vid_next_idx[key] += 1
-            how = _link_or_copy(src, self._video_path(key, fidx))
+            how = link_or_copy(src, self._video_path(key, fidx))
             size = src.stat().st_size
             if how == "linked":
                 self.bytes_linked += size
@@ -285,9 +275,9 @@ class LeRobotV3Writer:
                 self.bytes_copied += size
             self._vid_linked[lk] = fidx
             if key not in self._vid_info:
-                pr = _video.probe(src)
-                self._vid_info[key] = {"codec": pr["codec"], "pix_fmt": pr["pix_fmt"],
-                                       "height": pr["height"], "width": pr["width"]}
+                vi = probe_video(src)
+                self._vid_info[key] = {"codec": codec_label(vi.codec), "pix_fmt": vi.pix_fmt,
+                                       "height": vi.height, "width": vi.width}
         return self._vid_linked[lk], float(ref.from_timestamp), float(ref.to_timestamp)
 
     # ------------------------------------------------------------------ finalize
@@ -297,66 +287,23 @@ class LeRobotV3Writer:
             info = self._vid_info.get(key) or {"codec": "av1" if "av1" in self.codec else "h264",
                                                "pix_fmt": self.pix_fmt, "height": self.video_keys[key][0],
                                                "width": self.video_keys[key][1]}
-            h, w = info["height"], info["width"]
-            feats[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-                          "info": {"video.height": h, "video.width": w, "video.codec": info["codec"],
-                                   "video.pix_fmt": info["pix_fmt"], "video.is_depth_map": False,
-                                   "video.fps": self.fps, "video.channels": 3, "has_audio": False}}
+            feats[key] = video_feature(info["height"], info["width"], info["codec"], info["pix_fmt"], self.fps)
         feats.update(self.data_features)
         return feats
 
-    def _episodes_table(self) -> pa.Table:
-        cols: dict[str, list] = {}
-        base = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
-                "dataset_from_index", "dataset_to_index"]
-        for k in base:
-            cols[k] = [r[k] for r in self.episodes]
-        fields = [pa.field("episode_index", pa.int64()), pa.field("tasks", pa.list_(pa.string())),
-                  pa.field("length", pa.int64())] + [pa.field(k, pa.int64()) for k in base[3:]]
+    def _episode_columns(self) -> dict[str, pa.Array]:
+        def col(name, typ):
+            return pa.array([r[name] for r in self.episodes], typ)
+
+        cols = {"episode_index": col("episode_index", pa.int64()), "tasks": col("tasks", pa.list_(pa.string())),
+                "length": col("length", pa.int64())}
+        for k in ("data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index"):
+            cols[k] = col(k, pa.int64())
         for key in self.video_keys:
             for s, t in (("chunk_index", pa.int64()), ("file_index", pa.int64()),
                          ("from_timestamp", pa.float64()), ("to_timestamp", pa.float64())):
-                name = f"videos/{key}/{s}"
-                cols[name] = [r[name] for r in self.episodes]
-                fields.append(pa.field(name, t))
-        order = list(self.video_keys) + list(self.data_features)
-        for feat in order:
-            is_img = feat in self.video_keys
-            is_int = (not is_img) and self.data_features[feat]["dtype"].startswith("int")
-            for s in STAT_KEYS:
-                name = f"stats/{feat}/{s}"
-                vals = [np.asarray(st[feat][s]).tolist() for st in self.episode_stats]
-                if s == "count":
-                    t = pa.list_(pa.int64())
-                elif is_img:
-                    t = pa.list_(pa.list_(pa.list_(pa.float64())))
-                elif is_int and s in ("min", "max"):
-                    t = pa.list_(pa.int64())
-                else:
-                    t = pa.list_(pa.float64())
-                cols[name] = vals
-                fields.append(pa.field(name, t))
-        cols["meta/episodes/chunk_index"] = [0] * len(self.episodes)
-        cols["meta/episodes/file_index"] = [0] * len(self.episodes)
-        fields += [pa.field("meta/episodes/chunk_index", pa.int64()), pa.field("meta/episodes/file_index", pa.int64())]
-        schema = pa.schema(fields)
-        return pa.Table.from_pydict({f.name: cols[f.name] for f in fields}, schema=schema)
-
-    def _tasks_table(self) -> pa.Table:
-        names = sorted(self.tasks, key=self.tasks.get)
-        t = pa.table({"task_index": pa.array([self.tasks[x] for x in names], pa.int64()),
-                      "__index_level_0__": pa.array(names, pa.large_string())})
-        pandas_meta = {
-            "index_columns": ["__index_level_0__"],
-            "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "str",
-                                "metadata": {"encoding": "UTF-8"}}],
-            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                         "numpy_type": "int64", "metadata": None},
-                        {"name": None, "field_name": "__index_level_0__", "pandas_type": "object",
-                         "numpy_type": "str", "metadata": None}],
-            "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
-            "pandas_version": "3.1.2"}
-        return t.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+                cols[f"videos/{key}/{s}"] = col(f"videos/{key}/{s}", t)
+        return cols
 
     def finalize(self) -> dict:
         """Close files, write meta/, move the dataset into place; returns a summary dict."""
@@ -373,25 +320,18 @@ class LeRobotV3Writer:
                 if cur is not None:
                     cur[1].close()
                     self._vid_cur[key] = None
-            ep_path = self.tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-            ep_path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(self._episodes_table(), ep_path, compression="snappy")
-            pq.write_table(self._tasks_table(), self.tmp / "meta" / "tasks.parquet", compression="snappy")
-            stats = aggregate_stats(self.episode_stats)
             order = list(self.video_keys) + list(self.data_features)
-            stats = {k: stats[k] for k in order}
-            (self.tmp / "meta" / "stats.json").write_text(stats_json(stats))
-            info = {
-                "codebase_version": CODEBASE_VERSION, "robot_type": self.robot_type,
-                "total_episodes": len(self.episodes), "total_frames": self.total_frames,
-                "total_tasks": len(self.tasks), "chunks_size": self.chunks_size,
-                "data_files_size_in_mb": self.data_files_size_in_mb,
-                "video_files_size_in_mb": self.video_files_size_in_mb, "fps": self.fps,
-                "splits": {"train": f"0:{len(self.episodes)}"}, "data_path": DATA_PATH,
-                "video_path": VIDEO_PATH if self.video_keys else None,
-                "features": self._features_json(),
-            }
-            (self.tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+            write_episodes(self.tmp, self._episode_columns(),
+                           {k: {s: np.stack([np.asarray(st[k][s]) for st in self.episode_stats]) for s in STAT_KEYS}
+                            for k in order})
+            write_tasks(self.tmp, sorted(self.tasks, key=self.tasks.get))
+            stats = aggregate_stats(self.episode_stats)
+            write_stats(self.tmp, {k: stats[k] for k in order})
+            write_info(self.tmp, robot_type=self.robot_type, total_episodes=len(self.episodes),
+                       total_frames=self.total_frames, total_tasks=len(self.tasks), chunks_size=self.chunks_size,
+                       data_files_size_in_mb=self.data_files_size_in_mb,
+                       video_files_size_in_mb=self.video_files_size_in_mb, fps=self.fps,
+                       features=self._features_json())
             if self.root.exists():
                 if not self.overwrite:
                     raise FileExistsError(self.root)

@@ -12,7 +12,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..lerobot.cut import link_or_copy
+from ..lerobot.meta_writer import link_or_copy
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
