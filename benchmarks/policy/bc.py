@@ -23,7 +23,7 @@ from curate.value.advantage import weighted_bc_loss
 from .curation import read_frames
 
 
-SIDECARS = ("sample_weights.parquet", "weights.parquet")  # curate filter's name first, DESIGN.md's second
+SIDECARS = ("sample_weights.parquet", "weights.parquet")  # curate filter's name first, the blueprint's older name second
 
 
 @dataclass

@@ -166,7 +166,8 @@ def variant_weights(variant: str, deltas: np.ndarray, top: float = TOP, tau: flo
 # --------------------------------------------------------------------------- stand-in filter
 def standin_filter(src: str | Path, out: str | Path, values: np.ndarray, variant: str,
                    h: int = H, top: float = TOP, tau: float = TAU, clip: float = CLIP) -> dict:
-    """Write what ``curate filter`` is specified to write (DESIGN.md §8), for one variant.
+    """Write what ``curate filter`` is specified to write (docs/architecture.md, "On-disk contracts":
+    filter outputs and sidecars), for one variant.
 
     binary / top: kept runs (consecutive frames with w = 1) become episodes; awr: every
     frame is kept and weighted.  Sidecars keyed by the output dataset's global index."""

@@ -37,7 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..value import baselines as B
-from ..value.labels import gt_curve
+from ..value.labels import gt_curve, load_annotations  # noqa: F401  (load_annotations: re-exported)
 from .. import atomic
 from ..value.metrics import (LOWER_IS_BETTER, METRIC_LABEL, METRICS, MissingDataError, paired_difference,
                              score_trajectory, summarize)
@@ -47,41 +47,6 @@ MODEL = "model"
 
 
 # ----------------------------------------------------------------------------- loading
-def load_annotations(path: str | Path) -> tuple[list[dict], bool]:
-    """-> (rows, has_dataset).  Rows get a 'dataset' label (from the file when it has none)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"annotations not found: {path}")
-    if path.suffix == ".jsonl":
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        default = path.name[: -len(".annotations.jsonl")] if path.name.endswith(".annotations.jsonl") else path.stem
-    else:
-        rows = pq.read_table(path).to_pylist()
-        default = path.parent.name if path.name == "annotations.parquet" else path.stem
-    if not rows:
-        raise ValueError(f"{path}: no annotations")
-    need = {"episode_index", "type", "m", "n", "T"}
-    for i, r in enumerate(rows):
-        miss = need - set(r)
-        if miss:
-            raise ValueError(f"{path}: row {i} lacks {sorted(miss)}")
-    has_ds = all(r.get("dataset") not in (None, "") for r in rows)
-    out = []
-    for r in rows:
-        r = dict(r)
-        r["dataset"] = str(r["dataset"]) if has_ds else default
-        r["episode_index"] = int(r["episode_index"])
-        r["T"] = int(r["T"])
-        r["m"] = None if r["m"] is None or (isinstance(r["m"], float) and math.isnan(r["m"])) else int(r["m"])
-        r["n"] = None if r["n"] is None or (isinstance(r["n"], float) and math.isnan(r["n"])) else int(r["n"])
-        out.append(r)
-    keys = [(r["dataset"], r["episode_index"]) for r in out]
-    if len(set(keys)) != len(keys):
-        dup = sorted({k for k in keys if keys.count(k) > 1})[:5]
-        raise ValueError(f"{path}: duplicate annotations for {dup}")
-    return out, has_ds
-
-
 def load_values(path: str | Path) -> dict[tuple[str | None, int], tuple[np.ndarray, np.ndarray]]:
     path = Path(path)
     if not path.exists():
@@ -154,7 +119,7 @@ def baseline_curves(name: str, ann: list[dict], dataset_root=None) -> dict:
     for ds, rows in by_ds.items():
         if ds not in roots:
             raise ValueError(f"baseline {name!r} decodes frames: pass dataset_root for dataset {ds!r}")
-        from ..lerobot._local import iter_episode_frames
+        from ..lerobot.episode_frames import iter_episode_frames
         want = {r["episode_index"]: r for r in rows}
         got = {}
         for ep, frames in iter_episode_frames(roots[ds], episodes=set(want)):

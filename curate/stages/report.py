@@ -126,7 +126,7 @@ def find_filter_report(quality_dir: Path) -> Path | None:
 def _annotation_lookup(annotations):
     if not annotations:
         return lambda ds, ei: None
-    from .bench import load_annotations
+    from ..value.labels import load_annotations
 
     rows, has_ds = load_annotations(annotations)
     by = {(r["dataset"] if has_ds else None, int(r["episode_index"])): r for r in rows}

@@ -122,7 +122,6 @@ class ScoreStage(Stage):
         self.vae_mode = self.cfg.get("vae_mode") or self.ck_metadata.get("vae_mode") or "window"
         self.checkpoint_hash = file_sha256(self.checkpoint / "model.safetensors")
         self.catalog_hash = file_sha256(self.ingest_dir / "episodes.parquet")
-        self._plan_units: list[str] = []
 
     def _bundled(self, spec, name: str):
         """The checkpoint's encoder spec, pointed at the copy ``curate train`` bundles beside the
@@ -193,7 +192,6 @@ class ScoreStage(Stage):
                                   "action_chunk": int(r.get("action_chunk") or H or 10)})
                 units.append(Unit(f"{ds}-{j:05d}", {"episodes": eps}, weight=len(eps)))
                 i += n
-        self._plan_units = [u.id for u in units]
         inputs = {"ingest": str(self.ingest_dir), "checkpoint": str(self.checkpoint),
                   "checkpoint_hash": self.checkpoint_hash}
         return Plan(units, errors, inputs)
@@ -229,7 +227,7 @@ class ScoreWorker(Worker):
         import torch
 
         from ..models.checkpoint import load_wvm
-        from ..value.inference import InferenceConfig, ScoringEngine
+        from ..value.inference import InferenceConfig
 
         self.stage = stage
         c = stage.cfg
@@ -250,9 +248,6 @@ class ScoreWorker(Worker):
         self.icfg = InferenceConfig(stride=int(c["stride"]), steps=int(c["steps"]), samples=int(c["samples"]),
                                     seed=int(c["seed"]), batch_size=int(c["batch_size"]), block=int(c["block"]),
                                     exact=c["exact"], clamp=bool(c["clamp"]), vae_mode=stage.vae_mode)
-        if stage.cnn:
-            from ..models.cnn_value import CNNScoringEngine
-        self.engine_cls = CNNScoringEngine if stage.cnn else ScoringEngine
 
     def _text(self, task_key: str, task: str):
         import torch
@@ -307,7 +302,11 @@ class ScoreWorker(Worker):
         st = self.stage
         result = UnitResult(unit.id, ok=True)
         done: dict[str, dict] = {}
-        engine = self.engine_cls(self.model, self.vae, self.icfg, device=self.device)
+        if st.cnn:  # the cnn-baseline's engine: the same interface, frames in
+            from ..models.cnn_value import CNNScoringEngine as ScoringEngine
+        else:
+            from ..value.inference import ScoringEngine
+        engine = ScoringEngine(self.model, self.vae, self.icfg, device=self.device)
         for res in engine.run(self._inputs(unit.payload["episodes"], result)):
             e, store = res.meta["ep"], res.meta["store"]
             try:

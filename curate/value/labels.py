@@ -10,6 +10,10 @@ m, n are inclusive frame indices with 0 < m < n < T - 1.
 """
 from __future__ import annotations
 
+import json
+import math
+from pathlib import Path
+
 import numpy as np
 
 TYPES = ("expert", "hesitation", "retry")
@@ -46,3 +50,42 @@ def gt_curve(type: str, m: int | None, n: int | None, T: int) -> np.ndarray:
     xs = np.array([p[0] for p in pts])
     ys = np.array([p[1] for p in pts])
     return np.clip(np.interp(np.arange(int(T), dtype=np.float64), xs, ys), 0.0, 1.0)
+
+
+def load_annotations(path: str | Path) -> tuple[list[dict], bool]:
+    """The benchmark annotations (``annotations.parquet`` or ``*.annotations.jsonl``: episode_index,
+    type, m, n, T[, dataset, ...]) -> (rows, has_dataset). Rows get a 'dataset' label (from the
+    file name when they carry none). Used by ``curate bench`` and ``curate report``."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"annotations not found: {path}")
+    if path.suffix == ".jsonl":
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        default = path.name[: -len(".annotations.jsonl")] if path.name.endswith(".annotations.jsonl") else path.stem
+    else:
+        import pyarrow.parquet as pq
+
+        rows = pq.read_table(path).to_pylist()
+        default = path.parent.name if path.name == "annotations.parquet" else path.stem
+    if not rows:
+        raise ValueError(f"{path}: no annotations")
+    need = {"episode_index", "type", "m", "n", "T"}
+    for i, r in enumerate(rows):
+        miss = need - set(r)
+        if miss:
+            raise ValueError(f"{path}: row {i} lacks {sorted(miss)}")
+    has_ds = all(r.get("dataset") not in (None, "") for r in rows)
+    out = []
+    for r in rows:
+        r = dict(r)
+        r["dataset"] = str(r["dataset"]) if has_ds else default
+        r["episode_index"] = int(r["episode_index"])
+        r["T"] = int(r["T"])
+        r["m"] = None if r["m"] is None or (isinstance(r["m"], float) and math.isnan(r["m"])) else int(r["m"])
+        r["n"] = None if r["n"] is None or (isinstance(r["n"], float) and math.isnan(r["n"])) else int(r["n"])
+        out.append(r)
+    keys = [(r["dataset"], r["episode_index"]) for r in out]
+    if len(set(keys)) != len(keys):
+        dup = sorted({k for k in keys if keys.count(k) > 1})[:5]
+        raise ValueError(f"{path}: duplicate annotations for {dup}")
+    return out, has_ds

@@ -139,7 +139,7 @@ def test_real_curate_filter_matches_standin(sub, tmp_path, variant):
     """The quality tables written for the oracle stand-in go through the real filter stage
     (in-process, with a catalog as `curate ingest` writes it) and give exactly the stand-in's
     rows, runs and weights -- so the trainer sees the same data on either path."""
-    filt = pytest.importorskip("curate.stages.filter")
+    from curate.stages import filter as filt
     from tests.filter.helpers import lerobot_episodes, write_catalog
 
     root, _ = sub

@@ -135,7 +135,6 @@ def test_continuous_batching_refills(mv, eps):
 def test_episode_vae_mode_scores_whole_episodes(mv, eps):
     """encode's 'episode' VAE mode: latents depend on the whole episode's phase groups, so the
     engine encodes each episode in one block; still batch-size invariant."""
-    pytest.importorskip("curate.value.encoding")
     a = _run(mv, eps, batch_size=1, block=2, vae_mode="episode")
     b = _run(mv, eps, batch_size=4, block=8, vae_mode="episode")
     w = _run(mv, eps, batch_size=4, vae_mode="window")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from curate.sources.errors import LengthMismatch, VideoDecodeError
+from curate.errors import LengthMismatch, VideoDecodeError
 from curate.video import (decode_resampled, fit_dims, n_target_frames, probe_video, resample_indices,
                           resize_center_crop)
 from tests.fixtures import corrupt, read_frame_id, write_video
@@ -124,6 +124,8 @@ def test_length_tolerance(videos):
 def test_probe(videos):
     vi = probe_video(videos["av1"])
     assert (vi.fps, vi.n_frames, vi.width, vi.height) == (30.0, 75, 64, 48)
+    assert (vi.pix_fmt, vi.start) == ("yuv420p", 0.0)
+    assert vi.codec in ("libdav1d", "libaom-av1", "av1")
 
 
 def test_decode_errors(tmp_path, videos):
