@@ -1,6 +1,7 @@
 """Writing a cut (:func:`write_cut`): the LeRobot v3.0 dataset of the kept segments — data rows,
 video entries pointing into the source files, ``meta/`` and the sidecars — and its
-:class:`CutResult`. Split out of :mod:`.cut`, which re-exports it."""
+:class:`CutResult`; ``meta/`` through :mod:`.meta_writer` (shared with the encoding writer). Split out
+of :mod:`.cut`, which re-exports it."""
 from __future__ import annotations
 
 import json

@@ -27,7 +27,8 @@ episode and may exceed the limit by one episode.  Data and video roll independen
 ``chunks_size`` files per chunk folder.  Identical inputs give identical bytes (SVT-AV1 runs
 with one logical processor, MP4s are muxed bitexact).
 
-The layout constants live in :mod:`.layout`, the stats in :mod:`.stats` (re-exported here).
+The layout constants live in :mod:`.layout`, the stats in :mod:`.stats` (re-exported here);
+``meta/`` is written by :mod:`.meta_writer`, the one writer of it (the cut uses it too).
 """
 from __future__ import annotations
 

@@ -120,3 +120,41 @@ def test_lerobot_loads_both(pair):
     for r in list(res.values()):
         for item in r["items"]:
             assert item["diff"][KEY] < 1e-6
+
+
+def test_hf_metadata_is_one_for_both_writers(tmp_path):
+    """Where the cut has no source parquet to copy it from (a video-file source), its data
+    parquet carries the same ``huggingface`` metadata as the writer's for the same features."""
+    from curate.lerobot.writer import LeRobotV3Writer
+    from tests.fixtures.video import write_video
+
+    rels = [f"ep{i}.mp4" for i in range(2)]
+    for r in rels:
+        write_video(tmp_path / "src" / r, 12, fps=10, size=(32, 32))
+    src = cut.video_source("vf", "videofolder", str(tmp_path / "src"),
+                           [{"video_path": r, "n_frames": 12, "fps": 10, "task": "wave"} for r in rels])
+    cut.write_cut(tmp_path / "c", src, np.array([0, 1]), np.array([0, 2]), np.array([12, 10]))
+    w = LeRobotV3Writer(tmp_path / "w", fps=10, features={}, video_keys={"observation.images.main": (32, 32)})
+    w.add_episode("wave", {}, {"observation.images.main": np.zeros((12, 32, 32, 3), np.uint8)})
+    w.finalize()
+    mc, mw = (_schema(tmp_path / r / DATA)[1] for r in ("c", "w"))
+    assert mc[b"huggingface"] == mw[b"huggingface"]
+    assert _schema(tmp_path / "c" / DATA)[0].equals(_schema(tmp_path / "w" / DATA)[0])
+    for rel in (EPISODES, "meta/tasks.parquet"):
+        assert _schema(tmp_path / "c" / rel) == _schema(tmp_path / "w" / rel), rel
+
+
+@needs_samples
+def test_cut_of_the_sample_writes_lerobots_tasks_parquet_byte_for_byte(tmp_path):
+    import pyarrow as pa
+
+    ref = SAMPLE / "meta/tasks.parquet"
+    creator = json.loads(pq.read_schema(ref).metadata[b"pandas"])["creator"]["version"]
+    src = cut.open_lerobot(str(SAMPLE))
+    n = src.n_episodes
+    cut.write_cut(tmp_path / "c", src, np.arange(n), np.zeros(n, np.int64), src.ep_length.copy())
+    ours = tmp_path / "c/meta/tasks.parquet"
+    assert pq.read_table(ours).to_pydict() == pq.read_table(ref).to_pydict()
+    if pa.__version__ != creator:
+        pytest.skip(f"byte check needs pyarrow {creator} (the sample's writer), have {pa.__version__}")
+    assert ours.read_bytes() == ref.read_bytes()
