@@ -277,7 +277,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     with lock, atomic.atomic_path(out) as tmp:
         _check_out(out, guarded, overwrite)  # again, under the lock
         tmp.mkdir(parents=True)
-        dropped: list[dict] = []
+        dropped: list = []  # one pyarrow table per output dataset
         for p in prepared:
             try:
                 report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, dec, rule, mode, cfg, prov, dropped)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from .. import atomic
 from .filter_rules import BELOW, KEPT, NOT_FINITE, Decision, Rule
@@ -62,46 +63,56 @@ def _run_max(v: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 def dataset_rows(dataset: str, rows: np.ndarray, row_e: np.ndarray, out_mask: np.ndarray, decision: Decision,
                  rule: Rule, mode: str, min_run: int | None, ep_dataset: np.ndarray, ep_key: np.ndarray,
-                 ep_index: np.ndarray, q_eps: np.ndarray, frame: np.ndarray) -> dict[str, list]:
-    """The ``dropped.parquet`` columns of one output dataset.
+                 ep_index: np.ndarray, q_eps: np.ndarray, frame: np.ndarray) -> pa.Table:
+    """The ``dropped.parquet`` rows of one output dataset (vectorised: one pass over its rows).
 
     ``rows`` (n,): its quality rows in output order, ``row_e`` (n,): their local episode (into
     ``q_eps``, the quality episode ids), ``out_mask`` (n,) bool: the rows the output trains on
     (cut: in the output dataset; weights: weight > 0); ``ep_index`` (len(q_eps),): source episode
     index per local episode; ``ep_dataset`` / ``ep_key``: per quality episode; ``frame``: per quality
     row its frame index."""
-    rule_code = decision.code[rows]
-    code = np.where(out_mask, KEPT, np.where(decision.keep[rows], SHORT, rule_code)).astype(np.int8)
+    code = np.where(out_mask, KEPT, np.where(decision.keep[rows], SHORT, decision.code[rows])).astype(np.int8)
     if mode != "cut":  # weights mode: only what the rule weighs 0 (nothing is ever "short")
         code[code == SHORT] = KEPT
     a, b = dropped_runs(row_e, code)
     c = code[a]
-    vmax = _run_max(decision.value[rows], a, b)
-    value = np.where(c == SHORT, (b - a).astype(np.float64), vmax)
+    value = np.where(c == SHORT, (b - a).astype(np.float64), _run_max(decision.value[rows], a, b))
     thr = np.full(len(a), np.nan)
     thr[c == BELOW] = np.nan if decision.threshold is None else decision.threshold
     if min_run is not None:
         thr[c == SHORT] = float(min_run)
     qe = q_eps[row_e[a]]
-    reasons = {BELOW: rule.reason(BELOW), NOT_FINITE: rule.reason(NOT_FINITE), SHORT: "run_shorter_than_min_run"}
-    return {"dataset": [dataset] * len(a), "source": np.asarray(ep_dataset)[qe].astype(str).tolist(),
-            "episode_key": np.asarray(ep_key)[qe].astype(str).tolist(),
-            "episode_index": np.asarray(ep_index, np.int64)[row_e[a]].tolist(),
-            "from_frame": np.asarray(frame)[rows[a]].astype(np.int64).tolist(),
-            "to_frame": (np.asarray(frame)[rows[b - 1]] + 1).astype(np.int64).tolist(),
-            "frames": (b - a).tolist(), "effect": ["removed" if mode == "cut" else "weight_zero"] * len(a),
-            "rule": ["min_run" if x == SHORT else rule.name for x in c], "reason": [reasons[int(x)] for x in c],
-            "value": [None if not np.isfinite(x) else float(x) for x in value],
-            "threshold": [None if np.isnan(x) else float(x) for x in thr]}
+    n = len(a)
+    f = np.asarray(frame, np.int64)
+    reasons = ["", rule.reason(BELOW), rule.reason(NOT_FINITE), "run_shorter_than_min_run"]
+    effect = "removed" if mode == "cut" else "weight_zero"
+    u_ep, inv = np.unique(qe, return_inverse=True)  # string columns built from codes (no Python loop per run)
+    cols = {"dataset": _strings(np.zeros(n, np.int64), [dataset]),
+            "source": _strings(inv, np.asarray(ep_dataset)[u_ep].astype(str).tolist()),
+            "episode_key": _strings(inv, np.asarray(ep_key)[u_ep].astype(str).tolist()),
+            "episode_index": pa.array(np.asarray(ep_index, np.int64)[row_e[a]], pa.int64()),
+            "from_frame": pa.array(f[rows[a]], pa.int64()), "to_frame": pa.array(f[rows[b - 1]] + 1, pa.int64()),
+            "frames": pa.array(b - a, pa.int64()), "effect": _strings(np.zeros(n, np.int64), [effect]),
+            "rule": _strings(c.astype(np.int64), ["", rule.name, rule.name, "min_run"]),
+            "reason": _strings(c.astype(np.int64), reasons),
+            "value": pa.array(value, pa.float64(), mask=~np.isfinite(value)),
+            "threshold": pa.array(thr, pa.float64(), mask=np.isnan(thr))}
+    return pa.table({k: cols[k] for k in COLUMNS})
 
 
-def write_dropped(path: Path, parts: list[dict[str, list]]) -> dict:
+def _strings(codes: np.ndarray, names: list[str]) -> pa.Array:
+    """A plain string column ``names[codes]``."""
+    return pa.DictionaryArray.from_arrays(pa.array(codes, pa.int64()), pa.array(names, pa.string())).cast(pa.string())
+
+
+def write_dropped(path: Path, parts: list[pa.Table]) -> dict:
     """Write the table (every part in order; written even when empty); returns the report block."""
-    cols = {k: [v for p in parts for v in p[k]] for k in COLUMNS}
-    t = pa.table({k: pa.array(cols[k], ty) for k, ty in COLUMNS.items()},
-                 metadata={"curate.schema": "dropped"})
-    atomic.write_parquet(path, t)
+    empty = pa.schema([pa.field(k, ty) for k, ty in COLUMNS.items()])
+    t = pa.concat_tables(parts) if parts else empty.empty_table()
+    atomic.write_parquet(path, t, metadata={"curate.schema": "dropped"})
     by: dict[str, int] = {}
-    for r, n in zip(cols["reason"], cols["frames"]):
-        by[r] = by.get(r, 0) + n
-    return {"file": path.name, "runs": t.num_rows, "frames": int(sum(cols["frames"])), "frames_by_reason": by}
+    if t.num_rows:
+        g = t.group_by("reason").aggregate([("frames", "sum")])
+        by = dict(zip(g.column("reason").to_pylist(), g.column("frames_sum").to_pylist()))
+    return {"file": path.name, "runs": t.num_rows, "frames": int(pc.sum(t.column("frames")).as_py() or 0),
+            "frames_by_reason": dict(sorted(by.items()))}
