@@ -51,13 +51,14 @@ def encode_episode(frames: np.ndarray, fps: int, codec: str = "libsvtav1", gop: 
                 out.mux(p)
         for p in st.encode(None):
             out.mux(p)
-    _normal_scheduling()
+    normal_scheduling()
     return buf.getvalue()
 
 
-def _normal_scheduling() -> None:
+def normal_scheduling() -> None:
     """SVT-AV1 switches the encoding thread to SCHED_FIFO (priority 99) where it may (root):
-    a real-time process then starves every other one on the machine. Put it back."""
+    a real-time process then starves every other one on the machine, and every thread or child
+    process it starts inherits it. Put it back; call it after any AV1 encode."""
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
