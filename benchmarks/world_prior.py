@@ -9,7 +9,7 @@ linear         linear-in-time progress (no training; ``curate bench --baseline l
 cnn            the no-world-model reference: ``model.preset: cnn-baseline`` (frames, no VAE)
 wvm-demo       the project's best CPU WVM today: the ``model`` / ``train`` sections of
                recipes/demo_model.yaml (synthetic-frame VAE, video stream from scratch, λ = 0)
-scratch        the WVM with λ = 1, video stream from scratch (paper "scratch")
+scratch        domain VAE (``curate pretrain vae``), video stream from scratch, λ = 1 (paper "scratch")
 pretrained     video stream from ``curate pretrain video`` on the unlabeled pool, λ = 1, p = 0.5
 no-video-loss  pretrained, λ = 0 (paper "w/o L_video")
 frozen         pretrained, video stream frozen (paper "frozen")
@@ -17,10 +17,14 @@ p0 / p1        pretrained, λ = 1, prefix_p 0 / 1
 hl-gauss       pretrained, λ = 1, the HL-Gauss value head
 =============  ===============================================================================
 
-The pretrained columns need ``curate pretrain vae`` + ``curate pretrain video`` (issue 16 items 1-2);
-where the CLI has no ``pretrain`` command they are skipped with a message, not faked. Their
-world model is pretrained once per seed on the ``pretrain`` pool plus the value pool (no labels)
-into ``<out>/pretrain/s<seed>`` and shared by every pretrained column of that seed.
+The pretrained columns (and ``scratch``, which shares their domain VAE) need ``curate pretrain vae`` +
+``curate pretrain video`` (issue 16 items 1-2); where the CLI has no ``pretrain`` command they are
+skipped with a message, not faked. Their world model is pretrained on the ``pretrain`` pool plus
+the value pool (no labels) into ``<out>/pretrain/s<seed>`` with the ``pretrain`` section of
+recipes/own_data.yaml (steps from ``--vae-steps`` / ``--video-steps``), once per seed (or once for
+all seeds with ``--pretrain-seed``), and shared by every such column. Those columns also share one
+ingest + encode of the value episodes per (seed, setting) under ``<out>/runs/_domain/`` (the same
+VAE and encode settings give the same windows), read through ``train.encode_dir``.
 
 Steps per (column, seed, K) in ``<out>/runs/<column>/k<K>_s<seed>/``: ``recipe.yaml`` →
 ``curate ingest`` (value pool, the first K experts of each task; ``--no-encode`` for cnn) →
@@ -62,14 +66,23 @@ TASKS = ("Lift", "PickPlaceCan", "Stack")
 METRICS = ("hesitation_rmse", "retry_voc", "expert_voc")
 LABEL = {"hesitation_rmse": "Hesitation-RMSE ↓", "retry_voc": "Retry-VOC ↑", "expert_voc": "Expert-VOC ↑"}
 PRETRAINED = ("pretrained", "no-video-loss", "frozen", "p0", "p1", "hl-gauss")
-COLUMNS = ("linear", "cnn", "wvm-demo", "scratch") + PRETRAINED
+DOMAIN = ("scratch",) + PRETRAINED          # the columns on the domain VAE of `curate pretrain vae`
+COLUMNS = ("linear", "cnn", "wvm-demo") + DOMAIN
 
 # wall-clock budget of the value step per column (minutes, 2 shared CPU cores); steps are set to fit
 BUDGET_MIN = {"cnn": 15, "wvm-demo": 15, "scratch": 15, **{c: 15 for c in PRETRAINED}}
 CNN_STEPS = 1500
 WVM_STEPS = 4000
-# the pretraining budget (separate from the value step), per seed
-PRETRAIN = {"vae": {"steps": 2000}, "video": {"steps": 4000}}
+# the pretraining budget (separate from the value step), per pretraining seed
+VAE_STEPS, VIDEO_STEPS = 1500, 3000
+
+
+def pretrain_section() -> dict:
+    """recipes/own_data.yaml's ``pretrain`` section (the shipped `curate fit` configuration) with
+    the benchmark's step budgets."""
+    pre = copy.deepcopy(yaml.safe_load((REPO / "recipes" / "own_data.yaml").read_text())["pretrain"])
+    pre["vae"]["steps"], pre["video"]["steps"] = VAE_STEPS, VIDEO_STEPS
+    return pre
 
 
 def demo_model_sections() -> tuple[dict, dict, dict]:
@@ -92,9 +105,9 @@ def column_sections(col: str, seed: int, out: Path) -> tuple[dict, dict, dict]:
                 {k: encode[k] for k in ("rewind_ratio", "plateau_ratio")})
     if col == "wvm-demo":
         return model, train, encode
-    if col == "scratch":
-        return {**model, "lam": 1.0}, train, encode
     pre = out / "pretrain" / f"s{seed}" / "pretrain"
+    if col == "scratch":
+        return {**model, "vae_path": str(pre / "vae"), "lam": 1.0}, train, encode
     model = {**model, "vae_path": str(pre / "vae"), "wan_dir": str(pre / "video"), "video_init": "wan", "lam": 1.0,
              "prefix_p": 0.5}
     if col == "no-video-loss":
@@ -174,9 +187,10 @@ def eval_ingest(run: Runner, data: Path, out: Path, tasks) -> Path:
     return d / "ingest"
 
 
-def pretrain(run: Runner, data: Path, out: Path, seed: int, k: int, tasks) -> dict:
-    """World-model pretraining (VAE, then video stream) on the unlabeled pool + the value pool,
-    once per seed; {'seconds': {...}} or {'skipped': reason}."""
+def pretrain(run: Runner, data: Path, out: Path, seed: int, k: int, tasks, video: bool = True) -> dict:
+    """World-model pretraining (VAE, then video stream unless ``video`` is false: ``scratch`` needs
+    only the VAE) on the unlabeled pool + the value pool, once per seed; {'seconds': {...}} or
+    {'skipped': reason}."""
     if not run.has("pretrain", "video"):
         return {"skipped": "this curate has no `curate pretrain` (issue 16 items 1-2 not merged yet)"}
     d = out / "pretrain" / f"s{seed}"
@@ -185,26 +199,34 @@ def pretrain(run: Runner, data: Path, out: Path, seed: int, k: int, tasks) -> di
     srcs = [{**source(data, "pretrain", t), "role": "pretrain"} for t in tasks]
     srcs += [{**source(data, "value", t, k), "role": "pretrain"} for t in tasks]
     r = {"output": str(d), "seed": seed, "resolution": [64, 64], "sources": srcs, "encode": encode,
-         "model": {**model, "lam": 1.0}, "train": train, "pretrain": copy.deepcopy(PRETRAIN)}
+         "model": {**model, "lam": 1.0}, "train": train, "pretrain": pretrain_section()}
     rp = write_recipe(d / "recipe.yaml", r)
     secs = {"ingest": run("ingest", rp, "--no-encode", done=d / "ingest" / "episodes.parquet")}
     secs["pretrain_vae"] = run("pretrain", "vae", rp, done=d / "pretrain" / "vae" / "config.json")
-    secs["pretrain_video"] = run("pretrain", "video", rp, done=d / "pretrain" / "video" / "config.json")
+    if video:
+        secs["pretrain_video"] = run("pretrain", "video", rp, done=d / "pretrain" / "video" / "config.json")
     return {"seconds": secs, "dir": str(d / "pretrain")}
 
 
 def value_run(run: Runner, col: str, name: str, data: Path, out: Path, seed: int, value_sources: list[dict],
-              eval_ing: Path, ann: Path, held: str | None = None) -> dict:
+              eval_ing: Path, ann: Path, held: str | None = None, pre_seed: int | None = None) -> dict:
     d = out / "runs" / col / name
-    model, train, encode = column_sections(col, seed, out)
+    model, train, encode = column_sections(col, seed if pre_seed is None else pre_seed, out)
     r = {"output": str(d), "seed": seed, "resolution": [64, 64], "sources": value_sources,
          "encode": encode, "model": model, "train": train,
          "score": {"checkpoint": str(d / "train" / "final"), "ingest": str(eval_ing),
                    **({"datasets": [f"eval_{held}"]} if held else {})}}
-    rp = write_recipe(d / "recipe.yaml", r)
     secs = {}
-    ing = ["ingest", rp] + (["--no-encode"] if col == "cnn" else [])
-    secs["ingest"] = run(*ing, done=d / ("ingest" if col == "cnn" else "encode") / "_manifest.json")
+    if col in DOMAIN:  # one ingest + encode per (seed, setting) for every column on the domain VAE
+        shared = out / "runs" / "_domain" / name
+        rs = write_recipe(shared / "recipe.yaml", {**r, "output": str(shared), "score": {}})
+        secs["ingest"] = run("ingest", rs, done=shared / "encode" / "_manifest.json")
+        r["train"] = {**train, "encode_dir": str(shared / "encode"), "ingest_dir": str(shared / "ingest")}
+        rp = write_recipe(d / "recipe.yaml", r)
+    else:
+        rp = write_recipe(d / "recipe.yaml", r)
+        ing = ["ingest", rp] + (["--no-encode"] if col == "cnn" else [])
+        secs["ingest"] = run(*ing, done=d / ("ingest" if col == "cnn" else "encode") / "_manifest.json")
     secs["train"] = run("train", rp, done=d / "train" / "final" / "model.safetensors")
     secs["score"] = run("score", rp, done=d / "quality" / "values.parquet")
     secs["bench"] = run("bench", "--values", d / "quality" / "values.parquet", "--annotations", ann,
@@ -320,7 +342,7 @@ def render(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    global CNN_STEPS, WVM_STEPS
+    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("out/robosuite"))
     ap.add_argument("--out", type=Path, default=REPO / "out" / "world_prior")
@@ -331,6 +353,11 @@ def main(argv=None) -> int:
     ap.add_argument("--transfer", action="store_true", help="also the cross-task transfer runs (0 and 10 experts)")
     ap.add_argument("--cnn-steps", type=int, default=None, help=f"cnn-baseline steps (default {CNN_STEPS})")
     ap.add_argument("--wvm-steps", type=int, default=None, help=f"WVM steps (default {WVM_STEPS})")
+    ap.add_argument("--vae-steps", type=int, default=VAE_STEPS, help="curate pretrain vae steps")
+    ap.add_argument("--video-steps", type=int, default=VIDEO_STEPS, help="curate pretrain video steps")
+    ap.add_argument("--pretrain-seed", type=int, default=None,
+                    help="pretrain the world model once with this seed and share it across value seeds "
+                         "(default: once per value seed)")
     ap.add_argument("--curate-cli", default=f"{sys.executable} -m curate.cli")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--no-report", action="store_true",
@@ -338,6 +365,7 @@ def main(argv=None) -> int:
                          "without it, all steps done, writes results.md)")
     a = ap.parse_args(argv)
     CNN_STEPS, WVM_STEPS = a.cnn_steps or CNN_STEPS, a.wvm_steps or WVM_STEPS
+    VAE_STEPS, VIDEO_STEPS = a.vae_steps, a.video_steps
     a.out.mkdir(parents=True, exist_ok=True)
     run = Runner(a.curate_cli, a.out / "commands.log", a.dry_run)
     res_path = a.out / "results.json"
@@ -360,8 +388,9 @@ def main(argv=None) -> int:
             for setting, srcs, ann, held in settings:
                 key = (col, setting, seed)
                 name = f"{setting}_s{seed}"
-                if col in PRETRAINED:
-                    pre = pretrain(run, a.data, a.out, seed, a.k[0], a.tasks)
+                if col in DOMAIN:
+                    pre = pretrain(run, a.data, a.out, seed if a.pretrain_seed is None else a.pretrain_seed,
+                                   a.k[0], a.tasks, video=col != "scratch")
                     if "skipped" in pre:
                         skipped[col] = pre["skipped"]
                         print(f"[world_prior] {col}: skipped: {pre['skipped']}", file=sys.stderr)
@@ -370,7 +399,7 @@ def main(argv=None) -> int:
                     # the linear baseline is scored by every bench; its own row comes from the cnn/wvm benches
                     continue
                 t0 = time.monotonic()
-                info = value_run(run, col, name, a.data, a.out, seed, srcs, eval_ing, ann, held)
+                info = value_run(run, col, name, a.data, a.out, seed, srcs, eval_ing, ann, held, a.pretrain_seed)
                 if a.dry_run:
                     continue
                 d = Path(info["dir"])
@@ -420,7 +449,7 @@ def main(argv=None) -> int:
     uniq = {(p["column"], p["setting"], p["vs"]): p for p in pairs}
     results = {"runs": all_runs, "summary": summarize_runs(all_runs), "paired": list(uniq.values()),
                "skipped": skipped, "budgets_min": BUDGET_MIN, "cnn_steps": CNN_STEPS, "wvm_steps": WVM_STEPS,
-               "pretrain": PRETRAIN, "data": str(a.data)}
+               "pretrain": pretrain_section(), "pretrain_seed": a.pretrain_seed, "data": str(a.data)}
     res_path.write_text(json.dumps(results, indent=1, default=str))
     md = render(results)
     (a.out / "results.md").write_text("# World-prior benchmark\n\n" + md)

@@ -74,7 +74,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, connect_ti
         except ConnectionError as exc:
             raise ClusterUnreachable("cannot join the Ray cluster", address, str(exc).splitlines()[0]) from exc
     else:
-        ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
+        # "local": a new instance even when this machine runs another Ray (a `ray start` head,
+        # another user's job) that a bare ray.init() would otherwise try to join
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
                  _node_ip_address="127.0.0.1", **common)
     return True
 

@@ -275,5 +275,9 @@ def test_joins_a_ray_cluster(tmp_path, families):
         assert "Started a local Ray instance" not in r.stderr
         cat = pl.read_parquet(tmp_path / "out" / "ingest" / "episodes.parquet")
         assert cat.height == 5 and (cat["status"] == "ok").all()
+        # without --address: a local start of its own, not an attempt to join the cluster running here
+        r = subprocess.run([sys.executable, "-m", "curate.cli", "--num-cpus", "1", "ingest", str(rec), "--overwrite"],
+                           env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
     finally:
         cluster.shutdown()
