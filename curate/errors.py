@@ -103,6 +103,12 @@ _OS_WHAT = {errno.EACCES: "permission denied", errno.EPERM: "permission denied",
             errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.ENOENT: "not found"}
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception's message as one line (its first), or its class name when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def os_error_line(exc: OSError) -> str:
     """An OSError as ``<what> — <file>: <why>`` (the file it names, when it names one)."""
     what = _OS_WHAT.get(exc.errno or -1, "I/O error")

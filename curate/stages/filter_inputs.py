@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..lerobot import cut
 from ..stage import StageError
 from .filter_quality import Quality, _problem_list
@@ -83,7 +83,7 @@ def _catalog(path: Path) -> dict[str, pa.Table]:
     try:
         t = pq.read_table(path)
     except (pa.ArrowException, OSError) as exc:
-        raise InputError("unreadable catalog", path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__) \
+        raise InputError("unreadable catalog", path, first_line(exc)) \
             from exc
     need = ["episode_key", "dataset", "format", "source_id", "episode_index", "task", "source_fps",
             "n_source_frames", "video_path"]

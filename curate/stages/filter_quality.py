@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..stage import StageError
 
 MAX_LISTED = 5
@@ -34,7 +34,7 @@ def _read(path: Path, columns: list[str], required: list[str], dictionary: tuple
     try:
         have = pq.read_schema(path).names
     except (pa.ArrowException, OSError) as exc:
-        raise InputError("not a Parquet file", path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__) \
+        raise InputError("not a Parquet file", path, first_line(exc)) \
             from exc
     miss = [c for c in required if c not in have]
     if miss:
@@ -43,8 +43,7 @@ def _read(path: Path, columns: list[str], required: list[str], dictionary: tuple
         return pq.read_table(path, columns=[c for c in columns if c in have], memory_map=True,
                              read_dictionary=[c for c in dictionary if c in have] or None)
     except (pa.ArrowException, OSError) as exc:
-        raise InputError("unreadable Parquet file", path, str(exc).splitlines()[0] if str(exc) else
-                         type(exc).__name__) from exc
+        raise InputError("unreadable Parquet file", path, first_line(exc)) from exc
 
 
 def _dict_codes(col: pa.ChunkedArray) -> tuple[np.ndarray, pa.Array]:

@@ -102,11 +102,6 @@ def run_validation(recipe: dict, model, out: Path, step: int, episodes: list[dic
 
 def validate(recipe: dict, model, out: Path, step: int) -> dict | None:
     """The validation hook: :func:`run_validation`, appended to ``val.jsonl``."""
-    try:
-        from ..value import inference  # noqa: F401
-    except ImportError:  # pragma: no cover - the score branch is merged in this build
-        log.warning("validation skipped: curate.value.inference is not available in this build")
-        return None
     res = run_validation(recipe, model, out, step)
     if res is not None:
         with open(out / "val.jsonl", "a") as f:

@@ -176,7 +176,7 @@ def test_fsdp_two_workers_match_ddp_and_resume(encoded, tmp_path, ray_local):
 
 
 def test_checkpoint_scores_with_curate_score(encoded, tmp_path, ray_local):
-    """The final checkpoint + its recorded encoders work with the score stage (branch score)."""
+    """The final checkpoint + its recorded encoders work with the score stage."""
     import pyarrow.parquet as pq
 
     from curate.stage import run_stage
