@@ -23,6 +23,7 @@ import click
 from . import __version__
 from .errors import CurateError, os_error_line
 from .recipe import RecipeError
+from .requires import need, set_command
 from .stage import EXIT_USAGE, RunOptions, StageError, StageReport
 
 
@@ -75,19 +76,31 @@ def _setup_logging(verbosity: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
 
 
-def command(name: str, group=None, **kw):
+def command(name: str, group=None, requires: tuple[str, ...] = (), **kw):
     """A subcommand (of ``group``, default the top level) with the global options and uniform
-    error handling."""
+    error handling. ``requires``: the optional packages (import names, :mod:`curate.requires`) it
+    needs, checked before the command imports anything (missing: one line, exit 2)."""
+    label = " ".join(["curate"] + ([group.name] if group is not None else []) + [name])
 
     def deco(f):
+        @functools.wraps(f)
+        def checked(g, **params):
+            set_command(label)
+            try:
+                need(*requires)
+                return f(g, **params)
+            finally:
+                set_command(None)
+
         @(group or main).command(name, **kw)
         @_global_options
         @click.pass_context
         @functools.wraps(f)
         def wrapper(ctx, **params):
             g = _merge_globals(ctx, params)
-            sys.exit(_guarded(f, g, params))
+            sys.exit(_guarded(checked, g, params))
 
+        wrapper.requires = tuple(requires)  # read by tests/test_requires.py
         return wrapper
 
     return deco

@@ -11,6 +11,7 @@ import click
 
 from .cli import Globals, command, run_options, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
+from .requires import MODEL, RAY, VIDEO
 
 
 
@@ -175,7 +176,7 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
         sys.exit(EXIT_USAGE)
 
 
-@command("report")
+@command("report", requires=("polars",))
 @click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder with metrics.json from curate bench (default: <output>/bench).")
@@ -226,7 +227,7 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     click.echo(f"report: {page}", err=True)
 
 
-@command("demo")
+@command("demo", requires=MODEL + RAY + VIDEO + ("polars",))
 @click.option("--out", type=click.Path(file_okay=False), default="out/demo", show_default=True,
               help="Everything the demo writes goes here.")
 @click.option("--quick", is_flag=True, help="A third of the episodes (a smoke run; metrics are noisier).")

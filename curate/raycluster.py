@@ -7,6 +7,7 @@ import socket
 import sys
 
 from .errors import ClusterUnreachable
+from .requires import need
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +55,7 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, connect_ti
     network. Calling it again in the same process is a no-op, so tests start Ray once.
     Joining gives up after ``connect_timeout`` seconds. True when this call initialised Ray.
     """
+    need("ray")
     import ray
 
     if ray.is_initialized():

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs curate into .venv (torch 2.13.0 CPU first, so no CUDA build is pulled).
+# Installs curate with every extra (`.[all]`: model, cluster, video, egodex, report; see pyproject.toml)
+# into .venv (torch 2.13.0 CPU first, so no CUDA build is pulled).
 #   scripts/install.sh           the package
 #   scripts/install.sh --test    + test dependencies, Debian's ffmpeg and chromium, and the
 #                                separate lerobot 0.4.4 reader environment (.venv-lerobot)
@@ -14,9 +15,9 @@ pip_q() { "$@" -q --disable-pip-version-check 2>&1 | grep -v "is ignored: it is 
 if [ ! -x .venv/bin/python ]; then "$PY" -m venv .venv; fi
 pip_q .venv/bin/python -m pip install "torch==2.13.0"
 if [ $want_test = 1 ]; then
-  pip_q .venv/bin/python -m pip install -e ".[test]"
+  pip_q .venv/bin/python -m pip install -e ".[all,test]"
 else
-  pip_q .venv/bin/python -m pip install -e .
+  pip_q .venv/bin/python -m pip install -e ".[all]"
 fi
 .venv/bin/python -c "import curate, torch; print('curate', curate.__version__, 'torch', torch.__version__)"
 

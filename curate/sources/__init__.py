@@ -74,6 +74,13 @@ def get_reader(cfg: SourceConfig) -> SourceReader:
     raise ValueError(f"source {cfg.name!r}: unknown format {cfg.format!r}; expected one of {FORMATS}")
 
 
+def source_requires(fmt: str) -> tuple[str, ...]:
+    """The optional packages (import names, :mod:`curate.requires`) the reader of ``fmt`` needs."""
+    from curate.sources.egodex import EgoDexReader  # lazy: as get_reader's (module-level reader imports: a later step)
+
+    return EgoDexReader.requires if fmt.lower() == "egodex" else ()
+
+
 def open_readers(cfgs: Iterable[SourceConfig]) -> list[SourceReader]:
     """One reader per source config (order kept). Unknown formats raise ValueError (a recipe error)."""
     return [get_reader(c) for c in cfgs]

@@ -32,6 +32,7 @@ from typing import Iterator
 import numpy as np
 
 from curate.paths import safe_join
+from curate.requires import need
 from curate.sources._files import FileReaderBase
 from curate.sources.base import EpisodeRef, ListingError
 from curate.sources.errors import BadMetadata, MissingInstruction, MissingMetadata, MissingVideo, SourceError
@@ -72,6 +73,12 @@ REQUIRED_GROUPS = ("transforms", "camera")  # per-frame poses; camera intrinsics
 class EgoDexReader(FileReaderBase):
     family = "egodex"
     default_probe = False
+
+    requires = ("h5py",)  # EgoDex metadata is HDF5 (the 'egodex' extra)
+
+    def __init__(self, cfg):
+        need(*self.requires)  # said before any listing
+        super().__init__(cfg)
 
     def list_episodes(self) -> Iterator[EpisodeRef | ListingError]:
         import h5py

@@ -18,6 +18,8 @@ from typing import Any
 
 from .. import atomic
 from ..framestore import JpegAccumulator, ShardWriter
+from ..requires import need
+from ..sources import source_requires
 from ..sources.finite import non_finite_by_episode, non_finite_frames, non_finite_message
 from ..splits import holdout_mask
 from ..stage import ErrorRow, Plan, Stage, Unit, UnitResult, Worker
@@ -307,6 +309,8 @@ def check_sources(recipe: dict) -> list[str]:
     for the unreadable ones (their errors also land in errors.parquet)."""
     from ..stage import StageError
 
+    for s in recipe.get("sources") or []:  # a family's optional package (EgoDex: h5py), before Ray starts
+        need(*source_requires(str(s.get("format", ""))))
     bad = unreadable_sources(recipe)
     if bad and len(bad) == len(recipe.get("sources") or []):
         raise StageError("no source can be read: " + "; ".join(f"{n}: {why}" for n, why in bad.items()))

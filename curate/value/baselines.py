@@ -8,9 +8,9 @@
 """
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from ..requires import need
 from .metrics import linear_baseline
 
 BASELINES = ("linear", "motion")
@@ -28,6 +28,9 @@ def motion_energy(frames: np.ndarray) -> np.ndarray:
     n = len(frames)
     if n == 0:
         return np.zeros(0)
+    need("cv2")
+    import cv2  # lazy: opencv is the optional 'video' extra; bench's core path does not need it
+
     h, w = frames.shape[1:3]
     step = max(1, int(np.ceil(max(h, w) / 64)))
     g = np.stack([cv2.cvtColor(f[::step, ::step], cv2.COLOR_RGB2GRAY) for f in frames]).astype(np.float32)
