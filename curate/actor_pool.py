@@ -13,7 +13,9 @@ import time
 import traceback
 from typing import Any
 
+from .errors import CurateError
 from .progress import _Progress, _ProgressCounter, _Reporter
+from .raycluster import cluster_resources
 from .stage import ErrorRow, RunOptions, Stage, StageError, Unit, UnitResult, Worker
 
 log = logging.getLogger(__name__)
@@ -84,8 +86,6 @@ def actor_error_row(unit: Unit, stage_name: str, exc: BaseException) -> ErrorRow
 
 def _raise_init_error(stage: Stage, err: tuple[str, str, BaseException | None]) -> None:
     """Every worker would fail the same way (the model is the same for every unit): stop once."""
-    from .errors import CurateError
-
     cls, msg, exc = err
     if isinstance(exc, (CurateError, StageError, OSError)):
         raise exc
@@ -100,7 +100,6 @@ def _resources() -> tuple[dict[str, float], float]:
     if ray is None or not ray.is_initialized():
         n = float(os.cpu_count() or 1)
         return {"CPU": n}, n
-    from .raycluster import cluster_resources
 
     res = cluster_resources()
     per_node = [float(nd.get("Resources", {}).get("CPU", 0)) for nd in ray.nodes() if nd.get("Alive")]

@@ -26,6 +26,9 @@ from pathlib import Path
 import torch
 
 from . import atomic
+from .models.configs import get_vae_config
+from .models.text import TEXT_PRESETS, TextConfig, TextEncoder
+from .models.wan_vae import VAEConfig, WanVAE
 
 COPY_WEIGHTS_MAX = 256 * 2 ** 20  # VAE weights up to this size are copied into the encode folder
 
@@ -93,9 +96,6 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
     official weights for pretrained runs, or a ``curate pretrain vae`` folder, whose
     ``config.json`` gives the architecture). Returns the saved config.
     """
-    from .models.configs import get_vae_config
-    from .models.wan_vae import WanVAE
-
     d = Path(vae_dir)
     d.mkdir(parents=True, exist_ok=True)
     name = model.get("vae", "vae-small")
@@ -106,8 +106,6 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
         own = src / "config.json" if src.is_dir() else src.parent / "config.json"
         pre = json.loads(own.read_text()) if own.exists() else {}
         if "vae_config" in pre:  # a `curate pretrain vae` folder (or its weights): its own architecture
-            from .models.wan_vae import VAEConfig
-
             cfg = VAEConfig(**pre["vae_config"])
             info.update(preset=pre.get("preset", name), vae_config=cfg.to_dict())
             if src.is_dir():
@@ -130,8 +128,6 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
 
 def load_vae(vae_dir: str | Path, device="cpu"):
     """The VAE saved by :func:`save_vae` (eval mode) and its config json."""
-    from .models.wan_vae import VAEConfig, WanVAE
-
     d = Path(vae_dir)
     info = json.loads((d / "config.json").read_text())
     cfg = VAEConfig(**info["vae_config"])
@@ -145,8 +141,6 @@ def save_text_encoder(enc_dir: str | Path, model: dict) -> dict:
     ``model.text``: preset name ('text-tiny' | 'umt5-xxl'); ``model.text_path``: local folder
     of the pretrained encoder (umT5-XXL); ``model.text_seed`` seeds the tiny one.
     """
-    from .models.text import TEXT_PRESETS, TextEncoder
-
     d = Path(enc_dir)
     d.mkdir(parents=True, exist_ok=True)
     name = model.get("text", "text-tiny")
@@ -169,8 +163,6 @@ def save_text_encoder(enc_dir: str | Path, model: dict) -> dict:
 
 
 def load_text_encoder(enc_dir: str | Path, device="cpu"):
-    from .models.text import TextConfig, TextEncoder
-
     d = Path(enc_dir)
     info = json.loads((d / "config.json").read_text())
     cfg = TextConfig(**info["text_config"])

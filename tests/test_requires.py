@@ -77,6 +77,25 @@ def test_filter_check_bench_import_no_extra(tmp_path):
     assert list((bench / "plots").glob("*.png"))  # matplotlib is core: bench's plots need no extra
 
 
+def test_synth_and_report_import_only_what_they_declare(tmp_path):
+    """synth declares the video extra, report polars: neither imports torch, Ray or h5py."""
+    if not V30.is_dir():
+        pytest.skip(f"shared samples not found at {SAMPLES}")
+    q = setup(tmp_path, [("v30", "lerobot", str(V30), *lerobot_episodes("v30", str(V30)))])
+    argv = [["synth", "--out", str(tmp_path / "synth"), "--episodes", "2", "--resolution", "32", "32",
+             "--types", "expert", "--families", "push", "--codec", "h264"],
+            ["report", str(q), "--videos", "none", "--out", str(tmp_path / "report")]]
+    run = _python(_RUN, json.dumps(argv))
+    assert run.returncode == 0, run.stderr
+    res = json.loads(run.stdout.splitlines()[-1])
+    assert res["codes"] == [0, 0], run.stderr
+    declared = _declared()
+    allowed = set(declared["curate synth"]) | set(declared["curate report"])
+    assert allowed == {"cv2", "polars"}
+    assert set(res["modules"]) & set(requires.PACKAGES) <= allowed
+    assert (tmp_path / "report" / "index.html").is_file() and (tmp_path / "synth" / "meta" / "info.json").is_file()
+
+
 # (argv, the package made missing, the one line expected); a recipe path must exist for click
 _MISSING = [
     (["train", "{recipe}"], "torch", "error: curate train needs torch — pip install 'curate[model]'"),

@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from . import sidecars
 from .writer import VIDEO_PATH
 
 
@@ -171,8 +172,6 @@ def compact_dataset(root: str | os.PathLike) -> dict:
 
 def restamp_sidecars(root: str | os.PathLike) -> None:
     """Rewrite each sidecar with the identity of the dataset as it is now (after compaction)."""
-    from . import sidecars
-
     root = Path(root)
     ident = sidecars.identity(root)
     for name in sidecars.ALL:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from ..paths import walk_inside
 from .cut_common import QKEYS, CutError
 from .cut_sources import CutSource, VideoKey, link_or_copy
 
@@ -22,8 +23,6 @@ def link_tree(src_root: str, dst_root: Path, allow_link: bool = True, copy_dirs:
     files or folders) that resolve outside the source root: they are left out, never read,
     linked or copied (:func:`curate.paths.walk_inside`; the data and video files the episodes
     need were checked when the source was opened: :func:`source_file`)."""
-    from ..paths import walk_inside
-
     out: dict[str, Any] = {"bytes_linked": 0, "bytes_copied": 0, "files_linked": 0, "files_copied": 0}
     files, escapes = walk_inside(src_root, tops=("meta", "data", "videos"))
     for rel, real in files:

@@ -13,6 +13,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..errors import PathEscapes
+from ..paths import safe_join
+from ..video import probe_video
 from . import meta
 from .cut_common import DEFAULT_COLUMNS, QKEYS, STAT_KEYS, CutError
 from .layout import chunk_file as _chunk_file
@@ -28,9 +31,6 @@ class SourceEscape(CutError):
 def source_file(root: str, rel: str, resolved_root: str | None = None) -> str:
     """The real path of ``root/rel``, the only form in which a source file is read, linked or
     copied; :class:`SourceEscape` when it resolves outside the source root."""
-    from ..paths import safe_join
-    from ..errors import PathEscapes
-
     try:
         return os.path.realpath(safe_join(root, rel, resolved_root=resolved_root))
     except PathEscapes as e:
@@ -325,8 +325,6 @@ def _open_v21(root: str, info: dict, name: str | None) -> CutSource:
 def probe_video_file(path: str) -> dict:
     """Codec, pix_fmt, size, fps, frame count and start time of a video file, as a dict
     (:func:`curate.video.probe_video`)."""
-    from ..video import probe_video
-
     vi = probe_video(path)
     return {"codec": vi.codec, "pix_fmt": vi.pix_fmt, "width": vi.width, "height": vi.height, "fps": vi.fps,
             "frames": vi.n_frames, "start": vi.start}

@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow as pa
 
 from .cut_common import GLOBAL_QUANTILE_ROWS, QKEYS, QUANTILE_ROWS, QUANTILES, VIDEO_STAT_FRAMES, CutError, expand_segments
-from .stats import aggregate, fill_non_finite  # noqa: F401  (aggregate: re-exported)
+from .stats import aggregate, fill_non_finite, image_stats  # noqa: F401  (aggregate: re-exported)
 
 
 def _segment_stats(x: np.ndarray, starts: np.ndarray, lengths: np.ndarray, seg: np.ndarray,
@@ -93,8 +93,6 @@ def _column_matrix(col: pa.ChunkedArray | pa.Array, shape: list[int], n: int) ->
 def _decode_video_stats(path: str, from_ts: np.ndarray, lengths: np.ndarray, fps: int) -> dict[str, np.ndarray]:
     """Per-segment image stats from up to VIDEO_STAT_FRAMES evenly spaced frames (PyAV, one pass)."""
     import av
-
-    from .stats import image_stats
 
     want: dict[int, list[int]] = {}
     for s, (f0, n) in enumerate(zip(from_ts, lengths)):

@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 from ..errors import StageError
+from .meta_writer import link_or_copy
 
 REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 PREFIX = "lerobot:"
@@ -55,8 +56,6 @@ def resolve(path_or_repo: str) -> str:
 def _copy_tree(src: Path, dst: Path) -> None:
     """data/ and videos/ hard-linked (copied where refused), everything else copied: an edit of the
     published copy's metadata never reaches the original."""
-    from .meta_writer import link_or_copy
-
     for dirpath, _, files in os.walk(src):
         rel = Path(dirpath).relative_to(src)
         for f in files:

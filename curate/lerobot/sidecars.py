@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..paths import files_inside
+from .meta_writer import link_or_copy
 
 PROGRESS = "wvm_progress.parquet"
 PROGRESS_ALIAS = "sarm_progress.parquet"
@@ -146,6 +147,4 @@ def write_sidecars(root: Path, index: np.ndarray, episode_index: np.ndarray, fra
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
-    from .meta_writer import link_or_copy
-
     link_or_copy(src, dst)

@@ -32,6 +32,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..value.inference import EpisodeScore
+from .checkpoint import CheckpointError, check_weights_file, expected_shapes
+from .text import pad_embeddings
+
 PRESET = "cnn-baseline"
 CONFIG_KEY = "cnn_value_config"
 
@@ -141,8 +145,6 @@ def episode_values(model: CNNValueModel, frames: np.ndarray, text: torch.Tensor,
 
     Every call has shapes set by this episode alone, so the values do not depend on which
     other episodes are scored with it."""
-    from .text import pad_embeddings
-
     dev = next(model.parameters()).device
     T, L = len(frames), min(model.cfg.context, len(frames))
     x = torch.from_numpy(np.ascontiguousarray(frames)).to(dev)
@@ -175,8 +177,6 @@ def is_checkpoint(path) -> bool:
 def check(path) -> dict:
     """Validate a checkpoint folder without loading weights (config + safetensors header and
     every tensor shape against the config); returns its metadata."""
-    from .checkpoint import CheckpointError, check_weights_file, expected_shapes
-
     p = Path(path) / "config.json"
     try:
         doc = json.loads(p.read_text())
@@ -220,8 +220,6 @@ class CNNScoringEngine:
         self.clamp = bool(getattr(cfg, "clamp", False))
 
     def run(self, episodes: Iterable) -> Iterator:
-        from ..value.inference import EpisodeScore
-
         for ep in episodes:
             if len(ep.frames) == 0:
                 raise ValueError(f"{ep.key}: empty episode")

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+from .text import TEXT_PRESETS
 from .wan_dit import DiTConfig
+from .wan_vae import VAE_PRESETS
 from .wvm import WVMConfig
 
 WVM_PRESETS = {
@@ -41,10 +43,8 @@ def get_wvm_config(name: str, arch: dict | None = None, **overrides) -> WVMConfi
 
 
 def get_vae_config(name: str):
-    from .wan_vae import VAE_PRESETS
     return VAE_PRESETS[name]()
 
 
 def get_text_config(name: str):
-    from .text import TEXT_PRESETS
     return TEXT_PRESETS[name]()

@@ -20,6 +20,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .checkpoint import load_state_dict_file
+
 CACHE_T = 2
 
 LATENT_MEAN = [
@@ -365,7 +367,6 @@ class WanVAE(nn.Module):
     @classmethod
     def from_pretrained(cls, path, cfg: VAEConfig | None = None, device="cpu") -> "WanVAE":
         """Load ``Wan2.2_VAE.pth`` (torch.load weights_only=True) or a .safetensors, strictly."""
-        from .checkpoint import load_state_dict_file
         m = cls(cfg)
         m.load_state_dict(load_state_dict_file(path), strict=True)
         return m.to(device).eval()

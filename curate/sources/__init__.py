@@ -12,6 +12,11 @@ from typing import Iterable, Iterator
 from curate.sources.base import EpisodeRef, ListingError, SourceConfig, SourceReader, make_episode_key
 from curate.sources.errors import *  # noqa: F401,F403
 from curate.sources.errors import BadMetadata, SourceError
+from curate.sources.egodex import EgoDexReader
+from curate.sources.lerobot_v21 import LeRobotV21Reader
+from curate.sources.lerobot_v30 import LeRobotV30Reader
+from curate.sources.roboreward import RoboRewardReader
+from curate.sources.videofolder import VideoFolderReader
 
 __all__ = ["get_reader", "open_readers", "list_all", "FORMATS", "SourceConfig", "EpisodeRef", "ListingError",
            "SourceReader", "make_episode_key"]
@@ -56,28 +61,21 @@ def get_reader(cfg: SourceConfig) -> SourceReader:
     if fmt in ("lerobot", "lerobot-v2.1", "lerobot-v2", "lerobot-v3.0", "lerobot-v3"):
         v = _lerobot_version(os.fspath(cfg.path)) if fmt == "lerobot" else ("v3.0" if "3" in fmt else "v2.1")
         if v.startswith("v3"):
-            from curate.sources.lerobot_v30 import LeRobotV30Reader
             return LeRobotV30Reader(cfg)
         if v.startswith("v2"):
-            from curate.sources.lerobot_v21 import LeRobotV21Reader
             return LeRobotV21Reader(cfg)
         return _BrokenSource(cfg, BadMetadata(f"{cfg.path}/meta/info.json: unsupported codebase_version {v!r}"))
     if fmt == "egodex":
-        from curate.sources.egodex import EgoDexReader
         return EgoDexReader(cfg)
     if fmt == "roboreward":
-        from curate.sources.roboreward import RoboRewardReader
         return RoboRewardReader(cfg)
     if fmt in ("videofolder", "video_folder", "video-folder"):
-        from curate.sources.videofolder import VideoFolderReader
         return VideoFolderReader(cfg)
     raise ValueError(f"source {cfg.name!r}: unknown format {cfg.format!r}; expected one of {FORMATS}")
 
 
 def source_requires(fmt: str) -> tuple[str, ...]:
     """The optional packages (import names, :mod:`curate.requires`) the reader of ``fmt`` needs."""
-    from curate.sources.egodex import EgoDexReader  # lazy: as get_reader's (module-level reader imports: a later step)
-
     return EgoDexReader.requires if fmt.lower() == "egodex" else ()
 
 

@@ -7,7 +7,7 @@ from typing import Any, Iterator
 from curate.lerobot import meta
 from curate.paths import safe_join
 from curate.sources.base import EpisodeRef, ListingError, SourceConfig
-from curate.sources.errors import MissingVideo, SourceError
+from curate.sources.errors import EmptySource, MissingVideo, SourceError
 from curate.video import Frame, decode_resampled
 
 
@@ -92,7 +92,6 @@ class LeRobotReaderBase:
             yield self._whole_source_error(e)
             return
         if n == 0:
-            from curate.sources.errors import EmptySource
             yield self._whole_source_error(EmptySource(
                 f"{self.root}: no episodes listed for splits {list(self.cfg.splits)}"))
 

@@ -19,10 +19,10 @@ import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Iterator, Mapping, Protocol, runtime_checkable
 
+from curate.video import Frame
+
 if TYPE_CHECKING:  # pragma: no cover
     import pyarrow as pa
-
-    from curate.video import Frame
 
 __all__ = ["SourceConfig", "EpisodeRef", "ListingError", "SourceReader", "make_episode_key"]
 

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..lerobot import sidecars
+from ..lerobot import cut, sidecars
 from ..paths import files_inside, safe_join
 from ..sources.errors import PathEscapes
 from ..stage import StageError
@@ -153,8 +153,6 @@ def check_dataset(root: str | os.PathLike, sources: dict[str, str] | None = None
 
 def _check_source(root: Path, lin: pa.Table, sources: dict[str, str], info: dict,
                   notes: list[str]) -> list[str]:
-    from ..lerobot import cut
-
     probs = []
     recorded = json.loads((pq.read_schema(root / sidecars.LINEAGE).metadata or {}).get(b"curate.sources", b"{}")
                           or b"{}") or {}

@@ -22,6 +22,16 @@ from typing import Callable
 
 from .. import atomic
 from .. import recipe as rcp
+from ..stage import run_stage
+from ..synth import run_synth
+from ..value.metrics import METRIC_LABEL
+from .bench import run_bench
+from .encode import EncodeStage, encode_out_dir
+from .filter import FilterConfig, run_filter
+from .ingest import IngestStage, ingest_out_dir
+from .report import build_report
+from .score import ScoreStage, quality_out_dir
+from .train import run_train, train_out_dir
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEMO_RECIPE = ASSETS / "demo.yaml"
@@ -57,16 +67,6 @@ def run_demo(out: str | Path, *, opts, echo: Callable[[str], None] = print, over
 
     ``train``: train the WVM in the run (True) or score with the shipped checkpoint (False);
     None takes the recipe's ``demo.model``."""
-    from ..stage import run_stage
-    from ..synth import run_synth
-    from .bench import run_bench
-    from .encode import EncodeStage, encode_out_dir
-    from .filter import FilterConfig, run_filter
-    from .ingest import IngestStage, ingest_out_dir
-    from .report import build_report
-    from .score import ScoreStage, quality_out_dir
-    from .train import run_train, train_out_dir
-
     out = Path(out)
     r = demo_recipe(out, overrides)
     d = r["demo"]
@@ -142,8 +142,6 @@ def run_demo(out: str | Path, *, opts, echo: Callable[[str], None] = print, over
 
 
 def format_summary(s: dict) -> str:
-    from ..value.metrics import METRIC_LABEL
-
     lines = ["", "Suboptimal-Value-Bench on the held-out evaluation set (average over task families):", ""]
     methods = list(next(iter(s["metrics"].values())).keys())
     head = f"{'metric':<22}" + "".join(f"{('WVM' if m == 'model' else m):>12}" for m in methods)

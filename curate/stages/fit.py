@@ -22,13 +22,16 @@ from pathlib import Path
 from typing import Callable
 
 from .. import atomic
-from ..stage import StageError
+from ..stage import StageError, run_stage
+from .encode import EncodeStage, encode_out_dir
+from .ingest import IngestStage, ingest_out_dir
+from .pretrain import (pretrain_encode_dir, pretrain_encode_recipe, pretrain_root, run_pretrain_vae, run_pretrain_video,
+                       vae_config_of, video_config_of)
+from .train import run_train, train_config, train_config_hash, train_out_dir
 
 
 def value_recipe(recipe: dict) -> dict:
     """The recipe of the value step: the pretrained VAE and video stream where fit made them."""
-    from .pretrain import pretrain_root, vae_config_of, video_config_of
-
     r = copy.deepcopy(recipe)
     m = r.setdefault("model", {})
     root = pretrain_root(recipe)
@@ -41,8 +44,6 @@ def value_recipe(recipe: dict) -> dict:
 
 
 def _train_done(r: dict) -> bool:
-    from .train import train_config, train_config_hash, train_out_dir
-
     man = train_out_dir(r) / "_manifest.json"
     if not man.exists() or not (train_out_dir(r) / "final" / "model.safetensors").exists():
         return False
@@ -54,13 +55,6 @@ def _train_done(r: dict) -> bool:
 def run_fit(recipe: dict, opts, echo: Callable[[str], None] = print, overwrite: bool = False) -> dict:
     """Run (or resume) every step; returns {step: {status, seconds, ...}}. Raises StageError
     when a stage leaves failed units (its report is in the summary) or a step cannot run."""
-    from ..stage import run_stage
-    from .encode import EncodeStage, encode_out_dir
-    from .ingest import IngestStage, ingest_out_dir
-    from .pretrain import (pretrain_encode_dir, pretrain_encode_recipe, run_pretrain_vae, run_pretrain_video,
-                           vae_config_of, video_config_of)
-    from .train import run_train, train_out_dir
-
     out = Path(recipe["output"])
     out.mkdir(parents=True, exist_ok=True)
     quiet = bool(getattr(opts, "quiet", False))

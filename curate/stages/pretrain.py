@@ -42,8 +42,18 @@ from pathlib import Path
 import numpy as np
 
 from .. import atomic
+from ..framestore import decode_frames, iter_samples
+from ..models.checkpoint import load_wan_video, save_sharded
+from ..models.configs import get_vae_config
+from ..models.wan_vae import WanVAE
+from ..models.wvm import WVM
+from ..shards import read_index, shard_paths
 from ..stage import StageError
+from ..synth.vae_pretrain import motion_weights
+from ..textstore import file_sha256, read_table
 from . import pretrain_run as R
+from .train_config import build_model_config
+from .train_data import ShardStream, collate
 
 VAE_DEFAULTS = {
     "enabled": True, "preset": "vae-small", "arch": None, "spatial_compression": 16, "steps": 1000, "batch_size": 16, "crop": 32,
@@ -87,8 +97,6 @@ def build_vae_config(c: dict):
     """VAEConfig from ``preset``, ``spatial_compression`` (16 | 8 | 4) and ``arch`` overrides."""
     from dataclasses import replace
 
-    from ..models.configs import get_vae_config
-
     try:
         cfg = get_vae_config(c["preset"])
     except KeyError:
@@ -121,8 +129,6 @@ def _ingest_dirs(recipe: dict, key) -> list[Path]:
 def load_frame_pool(ingest_dirs: list[Path], pools, max_episodes=None) -> tuple[list[np.ndarray], list[str]]:
     """uint8 frames [T, H, W, 3] of every ok episode in ``pools`` of the ingest folders."""
     import pyarrow.parquet as pq
-
-    from ..framestore import decode_frames, iter_samples
 
     frames, keys = [], []
     for d in ingest_dirs:
@@ -168,10 +174,6 @@ def vae_clips(frames: list[np.ndarray], rng: np.random.Generator, batch: int, n:
 def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     import torch
     from safetensors.torch import save_file
-
-    from ..models.wan_vae import WanVAE
-    from ..synth.vae_pretrain import motion_weights
-    from ..textstore import file_sha256
 
     c = vae_config_of(recipe)
     seed = int(recipe.get("seed", 0))
@@ -261,13 +263,6 @@ def wan_config_json(dcfg) -> dict:
 
 def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     import torch
-
-    from ..models.checkpoint import load_wan_video, save_sharded
-    from ..models.wvm import WVM
-    from ..shards import read_index, shard_paths
-    from ..textstore import read_table
-    from .train_config import build_model_config
-    from .train_data import ShardStream, collate
 
     c = video_config_of(recipe)
     seed = int(recipe.get("seed", 0))

@@ -25,6 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from .. import atomic
+from ..stage import StageError
+from ..value.labels import load_annotations
+from ..value.metrics import METRIC_LABEL, METRICS
+from .filter import find_catalog
+from .report_data import episode_records, source_roots
+from .report_media import MediaLinker
+
 TYPE_COLOURS = {"hesitation": "#f0a030", "retry": "#d03030"}
 
 
@@ -51,8 +59,6 @@ def _fmt(v: Any) -> str:
 
 def metrics_table(metrics: dict) -> str:
     """HTML table of bench's metrics.json: one row per (dataset, method), one column per metric."""
-    from ..value.metrics import METRIC_LABEL, METRICS
-
     tables = metrics.get("tables") or {}
     if not tables:
         return "<p>No benchmark metrics.</p>"
@@ -98,9 +104,6 @@ def _find_catalog(qd: Path, ingest_dir: Path | None):
     """The catalog (ingest/episodes.parquet): ``ingest_dir``, else where the quality tables' manifest says."""
     import polars as pl
 
-    from ..stage import StageError
-    from .filter import find_catalog
-
     if ingest_dir and (Path(ingest_dir) / "episodes.parquet").is_file():
         return pl.read_parquet(Path(ingest_dir) / "episodes.parquet"), Path(ingest_dir)
     try:
@@ -126,7 +129,6 @@ def find_filter_report(quality_dir: Path) -> Path | None:
 def _annotation_lookup(annotations):
     if not annotations:
         return lambda ds, ei: None
-    from ..value.labels import load_annotations
 
     rows, has_ds = load_annotations(annotations)
     by = {(r["dataset"] if has_ds else None, int(r["episode_index"])): r for r in rows}
@@ -170,10 +172,6 @@ def build_report(quality_dir: str | Path, out: str | Path, *, metrics: dict | No
     report's); ``videos``: ``link`` (hard link, else copy), ``copy`` or ``none``; ``rrd``: also
     ``episodes.rrd`` where rerun-sdk is installed."""
     import polars as pl
-
-    from .. import atomic
-    from .report_data import episode_records, source_roots
-    from .report_media import MediaLinker
 
     qd = Path(quality_dir)
     values = _read(qd / "values.parquet")
@@ -241,7 +239,7 @@ def _asset(name: str) -> str:
 def _maybe_rrd(folder: Path, recs: list[dict]) -> dict:
     """``episodes.rrd`` for Rerun users, only where rerun-sdk is installed (never required)."""
     try:
-        from .report_rrd import write_rrd
+        from .report_rrd import write_rrd  # lazy: it imports rerun-sdk, optional and never required
     except ImportError:
         return {"written": False, "why": "rerun-sdk not installed"}
     return {"written": True, "file": "episodes.rrd", **write_rrd(folder / "episodes.rrd", folder, recs)}

@@ -12,6 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from ..lerobot.runs import chunk_safe_runs
+from ..value.labels import gt_curve
+
 SEGMENT_TYPES = ("hesitation", "retry")
 
 
@@ -62,8 +65,6 @@ def kept_mask(delta: np.ndarray | None, quality: float | None, fr: dict | None,
     else:
         return None
     if fr.get("mode", "cut") == "cut" and n:
-        from ..lerobot.runs import chunk_safe_runs
-
         # the dataset's own min_run (None in the top level means "the action chunk H")
         ds = (fr.get("datasets") or {}).get(dataset) or {} if dataset else {}
         min_run = ds.get("min_run") or fr.get("min_run") or fr.get("action_chunk") or 1
@@ -110,8 +111,6 @@ def episode_records(values, episodes, segments, chunks, catalog, ann_lookup, fr:
                     linker, roots: dict[str, str]) -> list[dict[str, Any]]:
     """One JSON-ready record per row of ``episodes`` (polars frames; ``segments``/``chunks``/``catalog``
     may be None; ``ann_lookup(dataset, episode_index)`` -> annotation dict or None)."""
-    from ..value.labels import gt_curve
-
     def groups(df, cols):
         if df is None:
             return {}

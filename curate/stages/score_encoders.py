@@ -8,7 +8,12 @@ import os
 from pathlib import Path
 
 from ..errors import CheckpointError
+from ..models.checkpoint import check_weights_file, expected_shapes
+from ..models.configs import get_vae_config
+from ..models.text import TEXT_PRESETS, TextEncoder
+from ..models.wan_vae import VAEConfig, WanVAE
 from ..stage import StageError
+from ..textstore import load_text_encoder, load_vae, read_table
 
 
 def _vae_spec_dict(spec) -> dict:
@@ -43,10 +48,6 @@ def check_vae_spec(spec, bundled: Path | None = None) -> None:
     """Validate the VAE a worker would load (format, header, shapes against its config)."""
     import torch
 
-    from ..models.checkpoint import check_weights_file, expected_shapes
-    from ..models.configs import get_vae_config
-    from ..models.wan_vae import VAEConfig, WanVAE
-
     spec = _vae_spec_dict(spec)
     info = _encoder_dir_info(spec, bundled, "VAE")
     try:
@@ -68,8 +69,6 @@ def check_vae_spec(spec, bundled: Path | None = None) -> None:
 
 def check_text_spec(spec, bundled: Path | None = None) -> None:
     """Validate the text encoder a worker would load (its folder, weights header)."""
-    from ..models.checkpoint import check_weights_file
-
     spec = {"preset": spec} if isinstance(spec, str) else dict(spec)
     info = _encoder_dir_info(spec, bundled, "text encoder")
     if info is None:
@@ -90,13 +89,8 @@ def _load_vae(spec, device):
     (random weights, seeded by ``seed``: tests and demos only)."""
     import torch
 
-    from ..models.configs import get_vae_config
-    from ..models.wan_vae import WanVAE
-
     spec = _vae_spec_dict(spec)
     if spec.get("dir") and (Path(spec["dir"]) / "config.json").is_file():
-        from ..textstore import load_vae
-
         return load_vae(spec["dir"], device=device)[0].eval()
     cfg = get_vae_config(spec.get("preset", "wan2.2-vae"))
     if spec.get("path"):
@@ -108,14 +102,10 @@ def _load_vae(spec, device):
 
 def _load_text(spec):
     """A text-encoder spec → (TextEncoder, text table {task_key: [L, D]} or {})."""
-    from ..models.text import TEXT_PRESETS, TextEncoder
-
     if isinstance(spec, str):
         spec = {"preset": spec}
     table = {}
     if spec.get("dir") and (Path(spec["dir"]) / "config.json").is_file():
-        from ..textstore import load_text_encoder, read_table
-
         enc = load_text_encoder(spec["dir"])[0]
         tdir = Path(spec["dir"]).parent / "text"
         if (tdir / "table.safetensors").is_file():

@@ -7,6 +7,10 @@ import os
 
 import numpy as np
 
+from ..lerobot import meta
+from ..value.advantage import chunk_delta
+from ..value.quality import detect_segments, episode_quality
+
 TABLES = ("values", "chunks", "episodes", "segments")
 
 # column name -> pyarrow type alias (the on-disk contract; schemas/quality.schema.json)
@@ -54,8 +58,6 @@ def segment_to_source(start: int, end: int, source_index: np.ndarray, n_source_f
 def lerobot_from_index(root: str | os.PathLike, fmt: str) -> dict[int, int]:
     """episode_index → global index of its first frame in a LeRobot dataset (v3.0:
     ``dataset_from_index``, else the cumulative ``length`` in episode order)."""
-    from ..lerobot import meta
-
     info = meta.read_info(root)
     lengths: dict[int, int] = {}
     explicit: dict[int, int] = {}
@@ -93,9 +95,6 @@ def _schema(columns: dict[str, str]):
 
 def episode_tables(e: dict, store: dict, res, cfg: dict) -> dict:
     """The four tables' rows of one scored episode (pyarrow tables)."""
-    from ..value.advantage import chunk_delta
-    from ..value.quality import detect_segments, episode_quality
-
     v, sd = np.asarray(res.values, np.float64), np.asarray(res.std, np.float64)
     T = len(v)
     ts_t = np.asarray(store.get("timestamp") or np.arange(T) / float(e["fps"]), np.float64)

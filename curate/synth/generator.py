@@ -28,6 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .. import outputs
 from ..lerobot.writer import LeRobotV3Writer
 from ..value.labels import gt_curve
 from .scene import Scene, random_scene
@@ -286,8 +287,6 @@ def run_synth(out: str | os.PathLike, episodes: int = 30, seed: int = 0, fps: in
     progress; ``index`` is the dataset's global frame index).  Episode lengths T lie in
     ``length_range`` (frames at ``fps``; the behaviour timings are sampled in frame units).  ``resolution`` is (height, width).  Deterministic for a seed.  Returns a summary.
     """
-    from .. import outputs
-
     t0 = time.perf_counter()
     if overwrite:  # the writer replaces the folder whole: only an earlier synth output, nothing else in it
         outputs.check_replaceable(Path(out), "synth")

@@ -29,6 +29,8 @@ import numpy as np
 import torch
 
 from .. import atomic
+from ..models.configs import get_vae_config
+from ..models.wan_vae import WanVAE
 from .generator import FAMILIES, episode_specs, render_episode
 
 CLIP = 5  # h + 1 frames: one 1-frame latent + one 4-frame latent
@@ -58,9 +60,6 @@ def pretrain_vae(out: str | Path, *, episodes: int = 400, seed: int = 11, resolu
     """Train ``vae-small`` on ``episodes`` expert episodes rendered for ``seed``; write
     ``out`` (safetensors, bf16) and ``out`` + ``.json`` (provenance and the loss curve)."""
     from safetensors.torch import save_file
-
-    from ..models.configs import get_vae_config
-    from ..models.wan_vae import WanVAE
 
     if crop % 16 or crop > resolution:
         raise ValueError(f"crop must be a multiple of 16 and <= resolution, got {crop}")

@@ -56,6 +56,9 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 import torch
 
+from ..models.text import pad_embeddings
+from ..models.wvm_cache import TextKV, VideoCache
+from . import encoding
 from .windows import H as DEFAULT_H, OverlapAverager, clip_indices, score_anchors
 
 
@@ -74,18 +77,11 @@ def _default_encode_windows(vae, frames: np.ndarray, anchors: np.ndarray, h: int
 
 
 def window_encoder() -> Callable:
-    """The window-encoding function shared with ``curate encode``/training.
-
-    ``curate.value.encoding.encode_current_windows(vae, frames, anchors, h, device=None)``
-    when that module provides it (so scoring encodes windows exactly as training did), else
-    the paper-exact per-window encoding above.
-    """
-    try:
-        from . import encoding  # type: ignore[attr-defined]
-    except ImportError:
-        return _default_encode_windows
-    fn = getattr(encoding, "encode_current_windows", None)
-    return fn if callable(fn) else _default_encode_windows
+    """The window-encoding function shared with ``curate encode``/training:
+    ``curate.value.encoding.encode_current_windows(vae, frames, anchors, h, device=None)``, so
+    scoring encodes windows exactly as training did (the benchmarks time it against the
+    paper-exact per-window encoding above)."""
+    return encoding.encode_current_windows
 
 
 # ----------------------------------------------------------------------------- noise
@@ -151,16 +147,12 @@ class EngineStats:
 
 # ----------------------------------------------------------------------------- model calls
 def _cache_rows(cache, idx: list[int] | slice):
-    from ..models.wvm_cache import VideoCache
-
     pick = (lambda x: x[idx]) if isinstance(idx, slice) else (lambda x: x.index_select(0, torch.tensor(idx, device=x.device)))
     return VideoCache([pick(x) for x in cache.k], [pick(x) for x in cache.v],
                       [pick(x) for x in cache.ctx_k], [pick(x) for x in cache.ctx_v])
 
 
 def _cat_caches(caches: list):
-    from ..models.wvm_cache import VideoCache
-
     if len(caches) == 1:
         return caches[0]
     cat = lambda xs: [torch.cat(parts, 0) for parts in zip(*xs)]
@@ -169,8 +161,6 @@ def _cat_caches(caches: list):
 
 
 def _cat_text_kv(kvs: list):
-    from ..models.wvm_cache import TextKV
-
     cat = lambda parts: [(torch.cat([p[i][0] for p in parts], 0), torch.cat([p[i][1] for p in parts], 0))
                          for i in range(len(parts[0]))]
     return TextKV(cat([t.video for t in kvs]), cat([t.value for t in kvs]))
@@ -187,8 +177,6 @@ def predict_chunks(model, cache, prefix: torch.Tensor, noise: torch.Tensor, step
 
 
 def _text_batch(model, text: torch.Tensor, n: int, device):
-    from ..models.text import pad_embeddings
-
     emb, lens = pad_embeddings([text.float()], model.cfg.video.text_len)
     return emb.to(device).expand(n, -1, -1), lens.to(device).expand(n)
 
