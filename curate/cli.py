@@ -23,7 +23,7 @@ import click
 from . import __version__
 from .errors import CurateError, os_error_line
 from .recipe import RecipeError
-from .requires import need, set_command
+from .requires import COMMANDS, need, set_command
 from .stage import EXIT_USAGE, RunOptions, StageError, StageReport
 
 
@@ -76,11 +76,12 @@ def _setup_logging(verbosity: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
 
 
-def command(name: str, group=None, requires: tuple[str, ...] = (), **kw):
+def command(name: str, group=None, **kw):
     """A subcommand (of ``group``, default the top level) with the global options and uniform
-    error handling. ``requires``: the optional packages (import names, :mod:`curate.requires`) it
-    needs, checked before the command imports anything (missing: one line, exit 2)."""
+    error handling. The optional packages it needs (``curate.requires.COMMANDS``) are checked
+    before the command imports anything (missing: one line, exit 2)."""
     label = " ".join(["curate"] + ([group.name] if group is not None else []) + [name])
+    requires = COMMANDS.get(label, ())
 
     def deco(f):
         @functools.wraps(f)

@@ -11,11 +11,10 @@ import click
 
 from .cli import Globals, _run, command, finish, load_recipe, recipe_argument, run_options, set_option, start_ray
 from .stage import check_output
-from .requires import MODEL, RAY, VIDEO
 
 
 
-@command("ingest", requires=MODEL + RAY + VIDEO)
+@command("ingest")
 @recipe_argument
 @click.option("--source", "sources", multiple=True, metavar="FORMAT:PATH",
               help="Add a source without a recipe: lerobot|egodex|roboreward|videofolder:PATH.")
@@ -69,7 +68,7 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mo
         sys.exit(code)
 
 
-@command("synth", requires=VIDEO)
+@command("synth")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Dataset folder to create.")
 @click.option("--episodes", type=click.IntRange(1), default=30, show_default=True)
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True)

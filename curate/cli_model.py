@@ -12,11 +12,10 @@ from .cli import (Globals, _run, command, finish, load_recipe, main, recipe_argu
                   start_ray)
 from .recipe import RecipeError
 from .stage import check_output
-from .requires import MODEL, RAY, VIDEO
 
 
 
-@command("train", requires=MODEL)
+@command("train")
 @recipe_argument
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
 @click.option("--steps", type=click.IntRange(1), default=None, help="Optimizer steps (train.steps).")
@@ -41,7 +40,7 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
                f"curves {train_out_dir(r) / 'log.jsonl'}, plot {summary.get('plot')}", err=True)
 
 
-@command("score", requires=MODEL + RAY + VIDEO)
+@command("score")
 @recipe_argument
 @click.option("--checkpoint", type=click.Path(exists=True, file_okay=False), default=None,
               help="WVM checkpoint folder (recipe score.checkpoint).")
@@ -107,7 +106,7 @@ def _pretrain_recipe(recipe, out, steps, overrides, which):
     return load_recipe(recipe, list(overrides) + extra, out=out)
 
 
-@command("vae", group=pretrain_group, requires=MODEL + VIDEO)
+@command("vae", group=pretrain_group)
 @_pretrain_options("vae")
 def pretrain_vae_cmd(g: Globals, recipe, out, steps, overrides):
     """Train the Wan2.2-architecture VAE as an autoencoder on the ingested frames
@@ -120,7 +119,7 @@ def pretrain_vae_cmd(g: Globals, recipe, out, steps, overrides):
                f"-> {s['out']} (set model.vae_path to it); plot {s.get('plot')}", err=True)
 
 
-@command("video", group=pretrain_group, requires=MODEL + RAY + VIDEO)
+@command("video", group=pretrain_group)
 @_pretrain_options("video")
 def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
     """Train the video stream alone with L_video on windows of every ingested episode
@@ -144,7 +143,7 @@ def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
                f"-> {s['out']} (set model.wan_dir to it, video_init: wan); plot {s.get('plot')}", err=True)
 
 
-@command("fit", requires=MODEL + RAY + VIDEO)
+@command("fit")
 @recipe_argument
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output root (recipe 'output').")
 @set_option

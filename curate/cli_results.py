@@ -11,7 +11,6 @@ import click
 
 from .cli import Globals, command, run_options, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
-from .requires import MODEL, RAY, VIDEO
 
 
 
@@ -176,7 +175,7 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
         sys.exit(EXIT_USAGE)
 
 
-@command("report", requires=("polars",))
+@command("report")
 @click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder with metrics.json from curate bench (default: <output>/bench).")
@@ -227,7 +226,7 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     click.echo(f"report: {page}", err=True)
 
 
-@command("demo", requires=MODEL + RAY + VIDEO + ("polars",))
+@command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="out/demo", show_default=True,
               help="Everything the demo writes goes here.")
 @click.option("--quick", is_flag=True, help="A third of the episodes (a smoke run; metrics are noisier).")

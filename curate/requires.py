@@ -3,8 +3,8 @@
 The core install (``pip install curate``) runs ``curate filter``, ``check`` and ``bench``; the rest
 comes in extras (pyproject.toml ``[project.optional-dependencies]``): ``model`` (torch and the
 encoders), ``cluster`` (Ray), ``video`` (OpenCV), ``egodex`` (h5py), ``report`` (polars), ``all``.
-A command declares the import names it needs (``curate.cli.command(..., requires=...)``); code that
-needs a package only on some paths (an EgoDex source, a Ray start, the motion baseline) calls
+Every command declares the import names it needs in :data:`COMMANDS` (checked by the
+``curate.cli.command`` wrapper before the command runs); code that needs a package only on some paths (an EgoDex source, a Ray start, the motion baseline) calls
 :func:`need` right before importing it. A missing package is one line and exit 2::
 
     error: curate train needs torch — pip install 'curate[model]'
@@ -34,6 +34,22 @@ PACKAGES: dict[str, tuple[str, str]] = {
 MODEL = ("torch", "safetensors", "transformers", "tokenizers")  # the WVM, its encoders, frame-store tensors
 RAY = ("ray",)  # every Stage runs on Ray actors
 VIDEO = ("cv2",)  # resizing decoded frames, frame-store JPEGs, synth rendering
+
+# what each command needs beyond the core (import names); every command is listed (tests/test_requires.py)
+COMMANDS: dict[str, tuple[str, ...]] = {
+    "curate ingest": MODEL + RAY + VIDEO,
+    "curate synth": VIDEO,
+    "curate check": (),
+    "curate train": MODEL,  # + Ray when train.workers > 1 (init_ray checks)
+    "curate score": MODEL + RAY + VIDEO,
+    "curate pretrain vae": MODEL + VIDEO,
+    "curate pretrain video": MODEL + RAY + VIDEO,
+    "curate fit": MODEL + RAY + VIDEO,
+    "curate filter": (),  # + h5py for an EgoDex source (its reader checks)
+    "curate bench": (),  # + OpenCV for the motion baseline (it checks)
+    "curate report": ("polars",),
+    "curate demo": MODEL + RAY + VIDEO + ("polars",),
+}
 
 _command: str | None = None  # the running command ("curate train"), set by the CLI wrapper
 

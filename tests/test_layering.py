@@ -13,13 +13,14 @@ PKG = Path(__file__).resolve().parents[1] / "curate"
 # module (dotted, without "curate.") or package prefix -> floor; the longest match wins
 FLOORS = {
     "": 0, "atomic": 0, "paths": 0, "errors": 0, "outputs": 0, "sources.errors": 0, "recipe": 0,
-    "raycluster": 0, "splits": 0, "requires": 0,
+    "raycluster": 0, "splits": 0,
     "video": 1, "framestore": 1, "shards": 1, "lerobot": 1,
     "value": 2, "models": 2,
     "sources": 3, "textstore": 3,
     "stage": 4, "actor_pool": 4, "progress": 4, "ledger": 4,
     "stages": 5, "synth": 5,
     "cli": 6, "cli_data": 6, "cli_model": 6, "cli_results": 6,
+    "requires": 0,
 }
 
 

@@ -142,13 +142,15 @@ def _names(reqs: list[str]) -> set[str]:
 
 
 def _declared() -> dict[str, tuple[str, ...]]:
-    """command path -> the import names it declares, from the click commands."""
+    """command path -> the import names its wrapper checks, from the click commands (groups left out)."""
     out = {}
 
     def walk(cmd, path):
         for name, sub in getattr(cmd, "commands", {}).items():
-            out[" ".join(path + [name])] = tuple(getattr(sub, "requires", ()))
-            walk(sub, path + [name])
+            if hasattr(sub, "commands"):
+                walk(sub, path + [name])
+            else:
+                out[" ".join(path + [name])] = sub.requires
 
     walk(main, ["curate"])
     return out
@@ -159,7 +161,8 @@ def test_pyproject_extras_name_every_declared_package():
     extras = proj["optional-dependencies"]
     core = _names(proj["dependencies"])
     declared = _declared()
-    assert declared["curate train"] == requires.MODEL and declared["curate filter"] == ()
+    assert set(declared) == set(requires.COMMANDS)  # every command declares, none is stale
+    assert declared == requires.COMMANDS and declared["curate filter"] == ()
     used = {m for mods in declared.values() for m in mods} | {"h5py"}  # h5py: the EgoDex reader's need()
     assert used <= set(requires.PACKAGES), used - set(requires.PACKAGES)
     for mod, (dist, extra) in requires.PACKAGES.items():

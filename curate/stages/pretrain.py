@@ -41,13 +41,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import atomic
 from ..framestore import decode_frames, iter_samples
 from ..models.checkpoint import load_wan_video, save_sharded
 from ..models.configs import get_vae_config
 from ..models.wan_vae import WanVAE
 from ..models.wvm import WVM
 from ..shards import read_index, shard_paths
+from .. import atomic
 from ..stage import StageError
 from ..synth.vae_pretrain import motion_weights
 from ..textstore import file_sha256, read_table
