@@ -4,13 +4,14 @@ The core install (``pip install curate``) runs ``curate filter``, ``check`` and 
 comes in extras (pyproject.toml ``[project.optional-dependencies]``): ``model`` (torch and the
 encoders), ``cluster`` (Ray), ``video`` (OpenCV), ``egodex`` (h5py), ``report`` (polars), ``all``.
 Every command declares the import names it needs in :data:`COMMANDS` (checked by the
-``curate.cli.command`` wrapper before the command runs); code that needs a package only on some paths (an EgoDex source, a Ray start, the motion baseline) calls
-:func:`need` right before importing it. A missing package is one line and exit 2::
+``curate.cli.command`` wrapper before the command runs); code that needs a package only on some
+paths (an EgoDex source, a Ray start, the motion baseline) calls :func:`need` right before
+importing it. A missing package is one line and exit 2::
 
     error: curate train needs torch — pip install 'curate[model]'
 
 The check is ``importlib.util.find_spec``: nothing is imported. ``tests/test_requires.py`` keeps
-:data:`PACKAGES` and pyproject's extras equal.
+:data:`PACKAGES`, :data:`COMMANDS`, the commands and pyproject's extras equal.
 """
 from __future__ import annotations
 

@@ -169,10 +169,12 @@ def test_pyproject_extras_name_every_declared_package():
         assert extra in extras, f"{mod}: no extra {extra!r} in pyproject.toml"
         assert dist in _names(extras[extra]), f"{mod}: extra {extra!r} lacks {dist}"
         assert dist not in core, f"{dist} is optional ({extra}) but a core dependency"
-    # `all` holds every per-need extra (the same requirement strings)
-    per_need = {e for _, e in requires.PACKAGES.values()}
-    for e in per_need:
-        assert set(extras[e]) <= set(extras["all"]), f"all lacks {set(extras[e]) - set(extras['all'])}"
+    # `all` holds every runtime extra (the same requirement strings); test, and lerobot / sim (other
+    # environments, other pins), are not curate's runtime
+    runtime = set(extras) - {"all", "test", "lerobot", "sim"}
+    assert {e for _, e in requires.PACKAGES.values()} <= runtime
+    for e in runtime:
+        assert set(extras[e]) <= set(extras["all"]), f"all lacks {e}: {set(extras[e]) - set(extras['all'])}"
     # the distributions named are the ones that really provide the import names (where installed)
     provided = packages_distributions()
     for mod, (dist, _) in requires.PACKAGES.items():
