@@ -20,6 +20,7 @@ FLOORS = {
     "stage": 4, "actor_pool": 4, "progress": 4, "ledger": 4,
     "stages": 5, "synth": 5,
     "cli": 6, "cli_data": 6, "cli_model": 6, "cli_results": 6,
+    "requires": 0,
 }
 
 
