@@ -35,6 +35,10 @@ def _run_unit_guarded(worker: Worker, unit: Unit, stage_name: str) -> UnitResult
 class _UnitActor:
     def __init__(self, stage: Stage, cpus: float | None = None, counter=None):
         stage.actor_cpus = cpus
+        if getattr(stage, "remote_out", None):  # an object-store output: this actor's own scratch folder
+            from .storage import worker_scratch
+
+            worker_scratch(stage)
         self.stage = stage
         self.counter = counter
         self.worker = None
@@ -66,7 +70,12 @@ class _UnitActor:
         rep = _Reporter(self.counter, unit.id)
         self.worker.report = rep
         try:
-            return _run_unit_guarded(self.worker, unit, self.stage.name)
+            r = _run_unit_guarded(self.worker, unit, self.stage.name)
+            if getattr(self.stage, "remote_out", None):
+                from .storage import publish_unit
+
+                r = publish_unit(self.stage, r)
+            return r
         finally:
             rep.flush()
 

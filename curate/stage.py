@@ -126,9 +126,17 @@ class Stage:
     actor_cpus: float | None = None  # set inside an actor: the CPUs Ray gave it
     # Paths (relative to the output folder) the stage owns; --overwrite clears them.
     owned_outputs: ClassVar[tuple[str, ...]] = ()
+    # output in a bucket (curate.storage): the unit outputs under these prefixes that finalize() reads
+    finalize_reads: ClassVar[tuple[str, ...]] = ()
+    remote_out: str | None = None
 
     def __init__(self, out_dir: str | os.PathLike):
-        self.out_dir = Path(out_dir)
+        from .storage import is_remote, scratch_for
+
+        # an object-store output (s3://…): the stage writes under a local scratch folder and
+        # curate.storage publishes to ``remote_out``
+        self.remote_out = str(out_dir).rstrip("/") if is_remote(out_dir) else None
+        self.out_dir = scratch_for(self.remote_out) if self.remote_out else Path(out_dir)
 
     def config(self) -> dict:
         """Everything that changes the stage's outputs; hashed into the config hash."""
@@ -189,7 +197,7 @@ class StageReport:
         s = (f"{self.stage}: {self.items_ok:,} items ok in {self.units_ok + self.units_skipped:,}/"
              f"{self.units_total:,} units ({self.units_skipped:,} already done)")
         if self.n_errors:
-            s += f", {self.n_errors:,} failed: see {self.out_dir / 'errors.parquet'}"
+            s += f", {self.n_errors:,} failed: see {self.out_dir}/errors.parquet"
         if self.stopped_early:
             s += " (stopped at the first failure: --strict)"
         if self.exit_code == EXIT_USAGE:
@@ -203,6 +211,12 @@ def check_output(stage: Stage, opts: RunOptions, config: bool = True) -> None:
     this before it starts Ray; :func:`run_stage` repeats them under the folder's lock."""
     from . import outputs
 
+    if getattr(stage, "remote_out", None):
+        from .storage import preflight_remote
+
+        preflight_remote(stage.remote_out, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
+                         config_hash=stage.config_hash() if config else None)
+        return
     outputs.preflight(stage.out_dir, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
                       config_hash=stage.config_hash() if config else None)
 
@@ -227,6 +241,12 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
     from . import outputs
 
     opts = opts or RunOptions()
+    if getattr(stage, "remote_out", None):  # an object store: the same rules over the bucket listing
+        from .storage import open_remote_output
+
+        with open_remote_output(stage, overwrite=opts.overwrite, config_hash=stage.config_hash(),
+                                owned=stage.owned_outputs) as claim:
+            return _run_claimed(stage, opts, claim)
     with outputs.open_output(stage.out_dir, stage.name, guarded=stage.guarded_paths(), overwrite=opts.overwrite,
                              config_hash=stage.config_hash(), owned=stage.owned_outputs) as claim:
         return _run_claimed(stage, opts, claim)
@@ -236,6 +256,7 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     from .actor_pool import _execute, _resources, _slots
     from .ledger import _load_done, _record, write_errors
     from .raycluster import init_ray
+    from .storage import fetch_parts, publish_changed, publish_files, snapshot
 
     t0 = time.monotonic()
     out = stage.out_dir
@@ -251,6 +272,7 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     }
     manifest_path = out / "_manifest.json"
     atomic.write_json(manifest_path, manifest)
+    publish_files(stage, "_manifest.json")
 
     done = _load_done(stage)
     wanted = set(ids)
@@ -281,10 +303,15 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     ordered = [results[u] for u in ids if u in results]
     for r in ordered + failed:
         errors.extend(r.errors)
+    if stage.remote_out:
+        fetch_parts(stage, ordered)
+    before = snapshot(stage) if stage.remote_out else {}
     summary = stage.finalize(ordered, errors)
     write_errors(out / "errors.parquet", errors)
+    if stage.remote_out:
+        publish_changed(stage, before)
     report = StageReport(
-        stage=stage.name, out_dir=out, units_total=len(ids),
+        stage=stage.name, out_dir=stage.remote_out or out, units_total=len(ids),
         units_ok=len(ordered) - len(set(done) & wanted), units_failed=len(failed),
         units_skipped=len(set(done) & wanted),
         items_ok=sum(r.items_ok for r in ordered), items_failed=sum(r.items_failed for r in ordered + failed),
@@ -297,4 +324,5 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
                     seconds=round(report.seconds, 3), summary=summary or {})
     manifest["files"] = sorted(set(claim.listing()) | {"_manifest.json"})
     atomic.write_json(manifest_path, manifest)
+    publish_files(stage, "_manifest.json")  # last: the run is done when the manifest says so
     return report

@@ -159,10 +159,12 @@ def resize_center_crop(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- probe
 
-def _open(path: str):
+def _open(path):
+    """``path``: a local file, or a seekable binary file object (an object-store reader:
+    :func:`curate.storage.open_ranged`; PyAV then reads only the byte ranges it needs)."""
     import av
 
-    if not os.path.isfile(path):
+    if isinstance(path, str) and not os.path.isfile(path):
         raise VideoDecodeError(f"{path}: video file does not exist")
     try:
         container = av.open(path, mode="r")
@@ -229,8 +231,9 @@ def decode_resampled(path, *, target_fps: float, size: tuple[int, int], from_tim
     ``skip_nonref``: sequential mode skips unused non-reference frames (module doc).
     Raises :class:`VideoDecodeError` (unreadable/truncated/zero frames),
     :class:`LengthMismatch`, :class:`BadMetadata`.
+    ``path`` may be a seekable binary file object (see :func:`_open`).
     """
-    path = os.fspath(path)
+    path = path if hasattr(path, "read") else os.fspath(path)
     if target_fps <= 0:
         raise ValueError(f"target_fps must be > 0, got {target_fps}")
     if mode not in ("auto", "sequential", "sparse"):

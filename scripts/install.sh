@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs curate into .venv (torch 2.13.0 CPU first, so no CUDA build is pulled).
 #   scripts/install.sh           the package
-#   scripts/install.sh --test    + test dependencies, Debian's ffmpeg and chromium, and the
+#   scripts/install.sh --test    + test dependencies (moto's S3 server for tests/s3), Debian's ffmpeg and chromium, and the
 #                                separate lerobot 0.4.4 reader environment (.venv-lerobot)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,7 +14,7 @@ pip_q() { "$@" -q --disable-pip-version-check 2>&1 | grep -v "is ignored: it is 
 if [ ! -x .venv/bin/python ]; then "$PY" -m venv .venv; fi
 pip_q .venv/bin/python -m pip install "torch==2.13.0"
 if [ $want_test = 1 ]; then
-  pip_q .venv/bin/python -m pip install -e ".[test]"
+  pip_q .venv/bin/python -m pip install -e ".[test,s3]"  # s3: s3fs; test: moto[server], boto3 (tests/s3)
 else
   pip_q .venv/bin/python -m pip install -e .
 fi

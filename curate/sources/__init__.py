@@ -52,6 +52,11 @@ def _lerobot_version(root: str) -> str:
 
 
 def get_reader(cfg: SourceConfig) -> SourceReader:
+    from curate.storage import is_remote
+
+    if is_remote(cfg.path):  # s3://… (LeRobot only): metadata copied, videos read by ranged requests
+        from curate.sources.remote import remote_reader
+        return remote_reader(cfg)
     fmt = cfg.format.lower()
     if fmt in ("lerobot", "lerobot-v2.1", "lerobot-v2", "lerobot-v3.0", "lerobot-v3"):
         v = _lerobot_version(os.fspath(cfg.path)) if fmt == "lerobot" else ("v3.0" if "3" in fmt else "v2.1")

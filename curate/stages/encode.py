@@ -346,5 +346,7 @@ def random_vae_line(recipe: dict) -> str:
             f"(seed {m['vae_seed']}): these latents are for tests only")
 
 
-def encode_out_dir(recipe: dict) -> Path:
-    return Path(recipe["output"]) / "encode"
+def encode_out_dir(recipe: dict) -> Path | str:
+    from ..storage import join
+
+    return join(recipe["output"], "encode")

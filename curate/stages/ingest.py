@@ -292,8 +292,15 @@ def unreadable_sources(recipe: dict) -> dict[str, str]:
     """Source name -> why its ``path`` cannot be read at all (checked before Ray starts)."""
     import os
 
+    from ..storage import is_remote, readable
+
     bad = {}
     for s in recipe.get("sources") or []:
+        if is_remote(s["path"]):
+            why = readable(str(s["path"]))
+            if why:
+                bad[s["name"]] = why
+            continue
         p = Path(str(s["path"]))
         if not p.exists():
             bad[s["name"]] = f"{p}: no such file or directory"
@@ -319,5 +326,7 @@ def source_roots(recipe: dict) -> list[tuple[str, str]]:
             if s.get("path")]
 
 
-def ingest_out_dir(recipe: dict) -> Path:
-    return Path(recipe["output"]) / "ingest"
+def ingest_out_dir(recipe: dict) -> Path | str:
+    from ..storage import join
+
+    return join(recipe["output"], "ingest")

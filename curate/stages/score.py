@@ -69,8 +69,10 @@ def score_config(recipe: dict) -> dict:
     return s
 
 
-def quality_out_dir(recipe: dict) -> Path:
-    return Path(recipe["output"]) / "quality"
+def quality_out_dir(recipe: dict) -> Path | str:
+    from ..storage import join
+
+    return join(recipe["output"], "quality")
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -81,15 +83,24 @@ class ScoreStage(Stage):
     # splitting units already keeps the cores busy (benchmarks/score_cores.py compares both)
     elastic_cpus = False
     owned_outputs = ("_parts",) + tuple(f"{t}.parquet" for t in TABLES) + ("errors.parquet",)
+    finalize_reads = ("_parts/",)
 
     def __init__(self, out_dir, recipe: dict, ingest_dir: str | os.PathLike | None = None):
         super().__init__(out_dir)
         self.recipe = recipe
         self.cfg = score_config(recipe)
-        self.ingest_dir = Path(ingest_dir or self.cfg["ingest"] or Path(recipe["output"]) / "ingest")
+        from ..storage import is_remote, join, local_copy
+
+        ing = ingest_dir or self.cfg["ingest"] or join(recipe["output"], "ingest")
+        # an ingest folder or checkpoint in a bucket: read through local read-only copies (curate.storage)
+        self.ingest_uri = str(ing).rstrip("/") if is_remote(ing) else None
+        self.ingest_dir = local_copy(ing, include=("episodes.parquet", "_manifest.json")) if self.ingest_uri \
+            else Path(ing)
         if not self.cfg["checkpoint"]:
             raise StageError("score: no checkpoint (recipe score.checkpoint or --checkpoint)")
-        self.checkpoint = Path(self.cfg["checkpoint"])
+        self.checkpoint_uri = str(self.cfg["checkpoint"]) if is_remote(self.cfg["checkpoint"]) else None
+        self.checkpoint = local_copy(self.checkpoint_uri, siblings=("encoders",)) if self.checkpoint_uri \
+            else Path(self.cfg["checkpoint"])
         if not (self.checkpoint / "config.json").is_file() or not (self.checkpoint / "model.safetensors").is_file():
             raise StageError(f"score: {self.checkpoint} is not a WVM checkpoint (config.json + model.safetensors)")
         if not (self.ingest_dir / "episodes.parquet").is_file():
@@ -177,7 +188,9 @@ class ScoreStage(Stage):
             fmt = rows[0].get("format") or ""
             if fmt.startswith("lerobot") and ds in sources:
                 try:
-                    from_index = lerobot_from_index(sources[ds]["path"], fmt)
+                    from ..storage import local_copy
+
+                    from_index = lerobot_from_index(local_copy(sources[ds]["path"], include=("meta/",)), fmt)
                 except Exception as exc:  # no global index then (null); the values are still fine
                     log.warning("score: %s: no LeRobot global index (%s: %s)", ds, type(exc).__name__, exc)
             H = int(sources.get(ds, {}).get("action_chunk") or 0)
@@ -194,7 +207,7 @@ class ScoreStage(Stage):
                 units.append(Unit(f"{ds}-{j:05d}", {"episodes": eps}, weight=len(eps)))
                 i += n
         self._plan_units = [u.id for u in units]
-        inputs = {"ingest": str(self.ingest_dir), "checkpoint": str(self.checkpoint),
+        inputs = {"ingest": self.ingest_uri or str(self.ingest_dir), "checkpoint": self.checkpoint_uri or str(self.checkpoint),
                   "checkpoint_hash": self.checkpoint_hash}
         return Plan(units, errors, inputs)
 
@@ -239,6 +252,10 @@ class ScoreWorker(Worker):
         self.device = torch.device(dev)
         if self.device.type == "cpu":  # the CPUs Ray gave this actor (more when it runs alone)
             torch.set_num_threads(max(1, int(stage.actor_cpus or stage.cpus_per_worker)))
+        if getattr(stage, "checkpoint_uri", None):  # this node's cached copy (the same path on every node)
+            from ..storage import local_copy
+
+            stage.checkpoint = local_copy(stage.checkpoint_uri, siblings=("encoders",))
         if stage.cnn:
             from ..models import cnn_value
 
@@ -267,6 +284,11 @@ class ScoreWorker(Worker):
         from ..value.inference import EpisodeInput
 
         frames_dir = self.stage.ingest_dir / "frames"
+        if getattr(self.stage, "ingest_uri", None):  # a bucket: this unit's shards, downloaded once per node
+            from ..storage import local_copy
+
+            frames_dir = local_copy(f"{self.stage.ingest_uri}/frames",
+                                    include=sorted({e["frames_shard"] for e in eps}))
         by_shard: dict[str, dict[str, dict]] = {}
         for e in eps:
             by_shard.setdefault(e["frames_shard"], {})[e["episode_key"]] = e

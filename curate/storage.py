@@ -1,0 +1,530 @@
+"""Object-store URIs beside local paths: the one helper layer (``s3://bucket/prefix`` or any fsspec URL).
+
+A local path keeps exactly the code paths it had; a URI goes through fsspec (``url_to_fs``; ``s3://``
+needs the ``s3`` extra: s3fs). Credentials and endpoint come from the standard environment variables
+(``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_ENDPOINT_URL`` / ``AWS_ENDPOINT_URL_S3``).
+
+* reading — :func:`open_ranged` (a file object that reads byte ranges on demand: PyAV seeks into a
+  long video without downloading it; :class:`RangedFile` counts the bytes it fetched),
+  :func:`local_copy` (a file or folder downloaded once into a read-only cache keyed by URI + ETags:
+  checkpoints, VAE / Wan folders, a source's metadata, a frame-store shard);
+* writing a stage's output — a stage writes under a local scratch folder; :func:`publish` uploads a
+  finished file to a temporary key beside its final key and copies it there (a reader sees the old
+  object or the whole new one); the ledger lives in the bucket and decides what is done; the manifest
+  is published last (:func:`open_remote_output`, :func:`publish_unit`, :func:`publish_changed`);
+* ownership — the rules of :mod:`curate.outputs` over the bucket listing: a prefix is written only
+  when empty or holding this stage's manifest; ``--overwrite`` deletes only the keys the manifest
+  lists (and the ledger's); never a key curate did not write.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+import stat
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+log = logging.getLogger(__name__)
+
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*)://")
+MANIFEST, LEDGER, LOCK = "_manifest.json", "_ledger", "_lock.json"
+_TEMP = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]{8}$")
+
+
+# ============================================================================ URIs
+
+def is_remote(p: Any) -> bool:
+    """Whether ``p`` is a URL fsspec opens (``s3://…``, ``gs://…``, ``memory://…``); ``file://`` and
+    every ``Path`` are local."""
+    if p is None or isinstance(p, os.PathLike):
+        return False
+    m = _SCHEME.match(str(p))
+    return bool(m) and m.group(1).lower() not in ("file", "local")
+
+
+def join(base: str | os.PathLike, *parts: str) -> str | Path:
+    """``base/part/…``: a ``str`` URI for a URI (``Path`` would fold ``s3://`` to ``s3:/``), else a Path."""
+    if not is_remote(base):
+        return Path(base).joinpath(*parts)
+    return "/".join([str(base).rstrip("/"), *(p.strip("/") for p in parts if p)])
+
+
+def _fs(uri: str):
+    """(filesystem, path without the scheme). One line when the extra is missing."""
+    import fsspec.core
+
+    try:
+        return fsspec.core.url_to_fs(str(uri))
+    except ImportError as exc:
+        from .errors import InputError
+
+        raise InputError(f"cannot open {uri}: {exc} — install the object-store extra: pip install 'curate[s3]'") \
+            from exc
+
+
+def _fresh(fs, path: str):
+    with contextlib.suppress(Exception):
+        fs.invalidate_cache(path)
+    return fs
+
+
+def exists(uri: str | os.PathLike) -> bool:
+    if not is_remote(uri):
+        return os.path.exists(uri)
+    fs, p = _fs(uri)
+    return _fresh(fs, p).exists(p)
+
+
+def isfile(uri: str | os.PathLike) -> bool:
+    if not is_remote(uri):
+        return os.path.isfile(uri)
+    fs, p = _fs(uri)
+    return _fresh(fs, p).isfile(p)
+
+
+def readable(uri: str) -> str | None:
+    """Why ``uri`` cannot be read (None: something is there): the driver's check before Ray starts."""
+    try:
+        fs, p = _fs(uri)
+        _fresh(fs, p)
+        if fs.isfile(p) or fs.ls(p, detail=False):
+            return None
+        return f"{uri}: no such object or prefix"
+    except FileNotFoundError:
+        return f"{uri}: no such object or prefix"
+    except PermissionError as exc:
+        return f"{uri}: access denied ({exc})"
+    except Exception as exc:  # no credentials, no endpoint, no bucket, …: one line
+        return f"{uri}: cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+
+
+def listing(uri: str) -> dict[str, dict]:
+    """{path relative to ``uri``: {"size", "etag"}} of every object under the prefix ``uri``."""
+    fs, p = _fs(uri)
+    _fresh(fs, p)
+    p = p.rstrip("/")
+    try:
+        found = fs.find(p, detail=True)
+    except FileNotFoundError:
+        return {}
+    out = {}
+    for k, info in found.items():
+        if info.get("type") == "directory" or not k.startswith(p + "/"):
+            continue
+        out[k[len(p) + 1:]] = {"size": int(info.get("size") or 0),
+                               "etag": str(info.get("ETag") or info.get("etag") or info.get("mtime") or "")}
+    return out
+
+
+def read_json(uri: str) -> dict | None:
+    fs, p = _fs(uri)
+    try:
+        with _fresh(fs, p).open(p, "rb") as f:
+            d = json.loads(f.read().decode())
+    except FileNotFoundError:
+        return None
+    except ValueError:
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
+# ============================================================================ reading
+
+class RangedFile(io.RawIOBase):
+    """A read-only, seekable file over an fsspec file: every read fetches only the bytes asked
+    for (plus the fsspec block); ``bytes_read`` / ``reads`` count what came over the wire."""
+
+    def __init__(self, uri: str, block_size: int = 1 << 18):
+        super().__init__()
+        fs, p = _fs(uri)
+        self.uri = str(uri)
+        self._f = fs.open(p, "rb", block_size=block_size, cache_type="blockcache")
+        self.size = int(self._f.size)
+        self.bytes_read = 0
+        self.reads = 0
+        fetch = self._f._fetch_range
+
+        def counted(start, end):
+            data = fetch(start, end)
+            self.bytes_read += len(data)
+            self.reads += 1
+            return data
+
+        self._f.cache.fetcher = counted  # the cache calls this for every range it lacks
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        data = self._f.read(len(b))
+        b[:len(data)] = data
+        return len(data)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._f.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._f.close()
+        super().close()
+
+    def __str__(self) -> str:  # error messages name the object
+        return self.uri
+
+
+def open_ranged(uri: str, block_size: int = 1 << 18) -> RangedFile:
+    """A seekable reader of one object that never downloads it whole (PyAV reads through it)."""
+    return RangedFile(uri, block_size)
+
+
+def cache_root() -> Path:
+    """``$CURATE_CACHE`` or ``~/.cache/curate/objects``: downloads keyed by URI + ETag."""
+    return Path(os.environ.get("CURATE_CACHE") or Path.home() / ".cache" / "curate" / "objects")
+
+
+def _key(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def _read_only(root: Path) -> None:
+    for p in [root, *root.rglob("*")]:
+        if p.is_file():
+            p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+
+
+def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
+               siblings: Iterable[str] = ()) -> Path:
+    """A local, read-only copy of the object or prefix ``uri`` (a local path is returned as it is).
+
+    Folder: only the keys under the ``include`` prefixes (all when None), laid out as under the
+    prefix; ``siblings``: folders beside ``uri`` fetched too (a checkpoint's ``../encoders``), so the
+    copy of ``uri`` is ``<cache>/<key>/<name>``. The key hashes the URI and every ETag: a changed
+    object gives a new copy; an unchanged one is downloaded once per machine."""
+    if not is_remote(uri):
+        return Path(uri)
+    uri = str(uri).rstrip("/")
+    fs, p = _fs(uri)
+    name = uri.rsplit("/", 1)[-1]
+    if _fresh(fs, p).isfile(p):
+        info = fs.info(p)
+        dest = cache_root() / _key(uri, info.get("ETag") or info.get("size")) / name
+        if not dest.is_file():
+            _download_all([(p, dest)], fs)
+        return dest
+    inc = tuple(include) if include is not None else None
+    objs = {r: v for r, v in listing(uri).items() if inc is None or r.startswith(inc) or r in inc}
+    parent = uri.rsplit("/", 1)[0]
+    sib = {s: listing(f"{parent}/{s}") for s in siblings}
+    if not objs:
+        raise FileNotFoundError(f"{uri}: no such object or prefix")
+    top = cache_root() / _key(uri, sorted((r, v["etag"]) for r, v in objs.items()),
+                              {s: sorted((r, v["etag"]) for r, v in o.items()) for s, o in sib.items()})
+    dest = top / name
+    if (top / ".complete").is_file():
+        return dest
+    pairs = [(f"{p}/{r}", dest / r) for r in objs]
+    ppath = p.rsplit("/", 1)[0]
+    pairs += [(f"{ppath}/{s}/{r}", top / s / r) for s, o in sib.items() for r in o]
+    _download_all(pairs, fs)
+    _read_only(top)
+    (top / ".complete").write_text("")
+    return dest
+
+
+def _download_all(pairs: list[tuple[str, Path]], fs) -> None:
+    """Each object to its local path, through a temporary name (a reader never sees a partial file)."""
+    for src, dest in pairs:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        try:
+            fs.get_file(src, str(tmp))
+            os.replace(tmp, dest)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+
+# ============================================================================ writing
+
+def _tmp_key(uri: str) -> str:
+    head, name = uri.rsplit("/", 1)
+    return f"{head}/.{name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def publish(local: str | os.PathLike, uri: str) -> None:
+    """Upload ``local`` to a temporary key beside ``uri``, then copy it onto ``uri`` and drop the
+    temporary key: the final key holds the old object or the whole new one, never a part."""
+    fs, p = _fs(uri)
+    tmp = _tmp_key(p)
+    fs.put_file(os.fspath(local), tmp)
+    try:
+        fs.copy(tmp, p)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            fs.rm_file(tmp)
+
+
+def remove(uri: str, rels: Iterable[str]) -> list[str]:
+    """Delete ``uri/rel`` for each ``rel`` (missing ones skipped); returns those deleted."""
+    fs, p = _fs(uri)
+    gone = []
+    for rel in sorted(set(rels)):
+        with contextlib.suppress(FileNotFoundError):
+            fs.rm_file(f"{p.rstrip('/')}/{rel}")
+            gone.append(rel)
+    return gone
+
+
+def is_temp_key(rel: str) -> bool:
+    return bool(_TEMP.match(rel.rsplit("/", 1)[-1]))
+
+
+def publish_tree(local: str | os.PathLike, uri: str, *, last: Iterable[str] = (MANIFEST,)) -> list[str]:
+    """Every file under ``local`` to ``uri`` (:func:`publish`), the ``last`` ones after all others.
+    Returns the relative paths."""
+    local = Path(local)
+    rels = sorted(p.relative_to(local).as_posix() for p in local.rglob("*") if p.is_file())
+    tail = [r for r in last if r in rels]
+    for r in [r for r in rels if r not in tail] + tail:
+        publish(local / r, f"{uri.rstrip('/')}/{r}")
+    return rels
+
+
+# ============================================================================ a stage's output in a bucket
+
+def scratch_for(uri: str) -> Path:
+    """The driver's local scratch folder of the output ``uri`` (wiped when a run claims it)."""
+    base = Path(os.environ.get("CURATE_SCRATCH") or Path(tempfile.gettempdir()) / "curate-scratch")
+    return base / _key(uri)
+
+
+class RemoteClaim:
+    """An output prefix checked, locked and ready for a stage (the bucket twin of outputs.Claim)."""
+
+    def __init__(self, uri: str, owned: tuple[str, ...], prior_files: list[str], foreign: dict[str, str]):
+        self.uri, self.owned = uri, owned
+        self.prior_files = prior_files
+        self.foreign = foreign  # rel -> etag of objects under the owned paths that were not the stage's
+
+    def listing(self) -> list[str]:
+        now = owned_objects(self.uri, self.owned)
+        return sorted(r for r, et in now.items() if self.foreign.get(r) != et)
+
+
+def owned_objects(uri: str, owned: Iterable[str]) -> dict[str, str]:
+    """{rel: etag} of the objects under the ``owned`` paths (curate's temporary keys left out)."""
+    owned = tuple(dict.fromkeys(owned))
+    return {r: v["etag"] for r, v in listing(uri).items()
+            if not is_temp_key(r) and any(r == o or r.startswith(o.rstrip("/") + "/") for o in owned)}
+
+
+def _ledger_listed(uri: str, objs: dict[str, dict]) -> set[str]:
+    got: set[str] = set()
+    fs, p = _fs(uri)
+    for r in objs:
+        if r.startswith(LEDGER + "/") and r.endswith(".json"):
+            got.add(r)
+            d = read_json(f"{uri}/{r}") or {}
+            outs = (d.get("result") or {}).get("outputs") if isinstance(d.get("result"), dict) else None
+            got.update(o for o in outs or [] if isinstance(o, str))
+    return got
+
+
+def check_remote_location(uri: str, guarded: Iterable[tuple[str, Any]]) -> None:
+    from .outputs import OutputRefused
+
+    u = uri.rstrip("/") + "/"
+    for what, g in guarded:
+        if g is None or not is_remote(g):
+            continue
+        gg = str(g).rstrip("/") + "/"
+        if u.startswith(gg) or gg.startswith(u):
+            raise OutputRefused(f"{uri}: is, lies inside or contains the {what} {g}; choose another output")
+
+
+def inspect_remote(uri: str, stage: str) -> dict | None:
+    """The prefix's manifest (None: nothing there); refuses a prefix curate did not write or another
+    stage's (:func:`curate.outputs.inspect_output` on the bucket listing)."""
+    from .outputs import OutputRefused
+
+    m = read_json(f"{uri}/{MANIFEST}")
+    if m is None:
+        foreign = [r for r in listing(uri) if not is_temp_key(r) and r != LOCK]
+        if foreign:
+            raise OutputRefused(f"{uri}: not empty (holds {foreign[0]!r}) and has no {MANIFEST}, so curate did "
+                                "not write it; curate writes only prefixes it wrote — choose an empty or new one")
+        return None
+    if m.get("stage") != stage:
+        raise OutputRefused(f"{uri}: holds `curate {m.get('stage')}` output, not {stage} output; choose another")
+    return m
+
+
+class RemoteLock:
+    """``_lock.json`` in the bucket: pid, host, start of the writer; a lock of a gone process on this
+    host is taken over. (An object store has no create-if-absent here: two runs started in the same
+    instant can both win; the ledger keeps their units consistent.)"""
+
+    def __init__(self, uri: str):
+        self.uri = f"{uri}/{LOCK}"
+        self.me: dict | None = None
+
+    def check(self) -> None:
+        from .outputs import OutputRefused, _alive
+
+        info = read_json(self.uri)
+        if info and _alive(info):
+            raise OutputRefused(f"{self.uri.rsplit('/', 1)[0]}: being written by another curate run (pid "
+                                f"{info.get('pid')} on {info.get('host')} since {info.get('since')}); wait for it, "
+                                f"or delete {self.uri} if that run is gone")
+
+    def __enter__(self) -> "RemoteLock":
+        from .outputs import _proc_start
+
+        self.check()
+        self.me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
+                   "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "nonce": uuid.uuid4().hex}
+        fs, p = _fs(self.uri)
+        fs.pipe_file(p, json.dumps(self.me).encode())
+        return self
+
+    def __exit__(self, *exc) -> None:
+        cur = read_json(self.uri)
+        if cur and self.me and cur.get("nonce") == self.me["nonce"]:
+            remove(self.uri.rsplit("/", 1)[0], [LOCK])
+
+
+def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_hash: str | None,
+                     lock: bool = True) -> dict | None:
+    from .outputs import OutputRefused
+
+    check_remote_location(uri, guarded)
+    m = inspect_remote(uri, stage)
+    if lock:
+        RemoteLock(uri).check()
+    if m is not None and not overwrite and config_hash is not None and m.get("config_hash") not in (None, config_hash):
+        raise OutputRefused(f"{uri}: holds {stage} output of another configuration (config hash "
+                            f"{m.get('config_hash')} != {config_hash}); pass --overwrite to replace it "
+                            "(only the keys its manifest lists are deleted), or choose another output")
+    return m
+
+
+@contextlib.contextmanager
+def open_remote_output(stage, *, overwrite: bool, config_hash: str, owned: Iterable[str]) -> Iterator[RemoteClaim]:
+    """:func:`curate.outputs.open_output` for an output in a bucket: check, lock, clear the listed
+    keys on --overwrite, drop curate's stale temporary keys, wipe the local scratch folder and fill
+    it with the bucket's ledger (what is done), publish a first manifest when there is none."""
+    uri = stage.remote_out
+    owned = tuple(dict.fromkeys([*owned, MANIFEST, LEDGER, "errors.parquet"]))
+    guarded = list(stage.guarded_paths())
+    preflight_remote(uri, stage.name, guarded, overwrite=overwrite, config_hash=config_hash)
+    with RemoteLock(uri):
+        m = preflight_remote(uri, stage.name, guarded, overwrite=overwrite, config_hash=config_hash, lock=False)
+        objs = listing(uri)
+        if m is not None and overwrite:
+            listed = m.get("files") if isinstance(m.get("files"), list) else list(owned_objects(uri, owned))
+            gone = remove(uri, (set(listed) | _ledger_listed(uri, objs)) - {MANIFEST})
+            log.info("%s: --overwrite removed %d objects of the earlier %s run", uri, len(gone), stage.name)
+            m, objs = None, listing(uri)
+        remove(uri, [r for r in objs if is_temp_key(r)])
+        scratch = Path(stage.out_dir)
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        fs, p = _fs(uri)
+        for r in objs:  # the ledger decides what is done
+            if r.startswith(LEDGER + "/") and r.endswith(".json"):
+                (scratch / LEDGER).mkdir(exist_ok=True)
+                fs.get_file(f"{p}/{r}", str(scratch / r))
+        if m is None:
+            before = owned_objects(uri, owned)
+            (scratch / MANIFEST).write_text(json.dumps({"stage": stage.name, "status": "claimed",
+                                                        "config_hash": config_hash, "files": [MANIFEST]}))
+            publish(scratch / MANIFEST, f"{uri}/{MANIFEST}")
+            claim = RemoteClaim(uri, owned, [MANIFEST], {k: v for k, v in before.items() if k != MANIFEST})
+        else:
+            listed = m.get("files")
+            now = owned_objects(uri, owned)
+            ours = set(listed) if isinstance(listed, list) else set(now)
+            ours |= _ledger_listed(uri, objs) | {MANIFEST}
+            claim = RemoteClaim(uri, owned, sorted(r for r in ours if r in now),
+                                {r: et for r, et in now.items() if r not in ours})
+        try:
+            yield claim
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def publish_files(stage, *rels: str) -> None:
+    """Files a driver wrote under its scratch folder (the manifest, a ledger entry) to the bucket."""
+    if getattr(stage, "remote_out", None):
+        for r in rels:
+            publish(Path(stage.out_dir) / r, f"{stage.remote_out}/{r}")
+
+
+def snapshot(stage) -> dict[str, tuple[int, int]]:
+    root = Path(stage.out_dir)
+    return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in root.rglob("*") if p.is_file()} if root.is_dir() else {}
+
+
+def publish_changed(stage, before: dict[str, tuple[int, int]]) -> list[str]:
+    """The files the driver's finalize wrote or changed (not the manifest: it goes last)."""
+    now = snapshot(stage)
+    rels = [r for r, st in sorted(now.items()) if before.get(r) != st and r != MANIFEST
+            and not is_temp_key(r)]
+    publish_files(stage, *rels)
+    return rels
+
+
+def fetch_parts(stage, results) -> None:
+    """The unit outputs a stage's finalize reads (``stage.finalize_reads``: path prefixes) from the
+    bucket into the driver's scratch folder."""
+    pre = tuple(getattr(stage, "finalize_reads", ()) or ())
+    if not pre:
+        return
+    fs, p = _fs(stage.remote_out)
+    for r in results:
+        for rel in r.outputs:
+            if rel.startswith(pre):
+                dest = Path(stage.out_dir) / rel
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                fs.get_file(f"{p}/{rel}", str(dest))
+
+
+def worker_scratch(stage) -> None:
+    """Inside an actor: the stage writes its units under this actor's own temporary folder (no
+    output folder shared with the driver or the other nodes)."""
+    stage.out_dir = Path(tempfile.mkdtemp(prefix="curate-unit-"))
+
+
+def publish_unit(stage, result):
+    """Inside an actor, after a unit: its outputs to the bucket (:func:`publish`), the local copies
+    removed. A failed upload fails the unit (it reruns next time: the ledger does not record it)."""
+    from .stage import ErrorRow
+
+    if not result.ok:
+        return result
+    try:
+        for rel in result.outputs:
+            local = Path(stage.out_dir) / rel
+            if local.is_file():
+                publish(local, f"{stage.remote_out}/{rel}")
+                local.unlink()
+    except Exception as exc:
+        result.ok = False
+        result.errors.append(ErrorRow.from_exception(result.unit_id, stage.name, exc))
+    return result
