@@ -13,9 +13,17 @@ from .cli import Globals, command, run_options, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
 
 
+class _PathOrURI(click.Path):
+    """A local path (checked as click.Path checks it) or an object-store URI (curate.storage)."""
+
+    def convert(self, value, param, ctx):
+        from .storage import is_remote
+
+        return value if is_remote(value) else super().convert(value, param, ctx)
+
 
 @command("filter")
-@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("quality_dir", type=_PathOrURI(exists=True, file_okay=False))
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: QUALITY_DIR/../filtered): one LeRobot v3.0 dataset per source "
                    "dataset + filter_report.json.")
@@ -42,7 +50,7 @@ from .stage import EXIT_USAGE, StageError
                    "for RA-BC, in sarm_progress; trained at full weight without RA-BC, and the filter says so; "
                    "e.g. H-1 so the last kept chunks keep their actions). Default 0.")
 @click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
-@click.option("--catalog", type=click.Path(exists=True), default=None,
+@click.option("--catalog", type=_PathOrURI(exists=True), default=None,
               help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
                    "inputs.catalog / inputs.ingest (what curate score records), else "
                    "QUALITY_DIR/../ingest/episodes.parquet.")
@@ -101,8 +109,12 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
                        hardlink=not copy_files and bool(fsec.get("hardlink", True)), datasets=tuple(datasets),
                        allow_missing=allow_missing or bool(fsec.get("allow_missing", False)),
                        merge=merge_name or fsec.get("merge"), compact=compact or bool(fsec.get("compact", False)))
-    out = out or str(Path(quality_dir).resolve().parent / "filtered")
-    rep = run_filter(quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r, overwrite=g.overwrite)
+    from .storage import filter_anywhere, is_remote
+
+    out = out or (str(quality_dir).rstrip("/").rsplit("/", 1)[0] + "/filtered" if is_remote(quality_dir)
+                  else str(Path(quality_dir).resolve().parent / "filtered"))
+    rep = filter_anywhere(run_filter, quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r,
+                          overwrite=g.overwrite, echo=lambda s: click.echo(s, err=True))
     k = rep.get("kappa")
     head = f"filter: {rep['rule']} ({rep['mode']})"
     if k is not None:
@@ -176,7 +188,7 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
 
 
 @command("report")
-@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("quality_dir", type=_PathOrURI(exists=True, file_okay=False))
 @click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder with metrics.json from curate bench (default: <output>/bench).")
 @click.option("--annotations", type=click.Path(exists=True, dir_okay=False), default=None,

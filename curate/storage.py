@@ -528,3 +528,85 @@ def publish_unit(stage, result):
         result.ok = False
         result.errors.append(ErrorRow.from_exception(result.unit_id, stage.name, exc))
     return result
+
+
+# ============================================================================ curate filter
+
+QUALITY_FILES = ("values.parquet", "chunks.parquet", "episodes.parquet", "segments.parquet", MANIFEST)
+COPY_LINE = ("filter: the output is in an object store: video and data files are copied (uploaded), not "
+             "hard-linked{compact}")
+
+
+def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=None, recipe=None,
+                    overwrite: bool = False, echo=None) -> dict:
+    """``run_filter`` where the quality folder, the catalog, a source or the output is a URI.
+
+    Inputs in a bucket are read from local read-only copies (a source whole: its files are copied
+    into the output anyway); an output in a bucket is written under a local scratch folder with
+    copies (or ``--compact``), then published key by key (temporary key, then copy), the manifest
+    last; keys the earlier filter run listed and this one did not write are deleted, no others."""
+    import dataclasses
+
+    srcs = dict(sources or {})
+    rec_srcs = [s for s in (recipe or {}).get("sources") or []]
+    remote_in = [p for p in [quality_dir, catalog, *srcs.values(), *(s.get("path") for s in rec_srcs)] if is_remote(p)]
+    if not remote_in and not is_remote(out):
+        return run_filter(quality_dir, out, cfg, catalog=catalog, sources=sources, recipe=recipe, overwrite=overwrite)
+    qlocal, ing = quality_dir, None
+    if is_remote(quality_dir):
+        qlocal = local_copy(quality_dir, include=QUALITY_FILES)
+        ing = ((read_json(f"{str(quality_dir).rstrip('/')}/{MANIFEST}") or {}).get("inputs") or {}).get("ingest")
+    if catalog is None and is_remote(ing):
+        catalog = ing
+    ing_inputs: dict = {}
+    if is_remote(catalog):
+        cat = str(catalog).rstrip("/")
+        if not cat.endswith(".parquet"):
+            ing_inputs = (read_json(f"{cat}/{MANIFEST}") or {}).get("inputs") or {}
+            cat = f"{cat}/episodes.parquet"
+        catalog = str(local_copy(cat))
+    # every source root that is a URI (recipe, ingest manifest, --source) -> its local copy
+    named = {s["name"]: s.get("path") for s in rec_srcs}
+    named.update({n: s.get("path") for n, s in ing_inputs.items() if isinstance(s, dict)})
+    named.update(srcs)
+    for name, p in named.items():
+        if is_remote(p):
+            srcs[name] = str(local_copy(p))
+    if not is_remote(out):
+        return run_filter(qlocal, out, cfg, catalog=catalog, sources=srcs, recipe=recipe, overwrite=overwrite)
+
+    uri = str(out).rstrip("/")
+    check_remote_location(uri, [("input quality folder", quality_dir), ("catalog", catalog)]
+                          + [(f"source dataset root of {n!r}", p) for n, p in named.items()])
+    if echo is not None:
+        echo(COPY_LINE.format(compact=" (--compact: only the kept packets)" if cfg.compact else ""))
+    old = inspect_remote(uri, "filter")
+    with RemoteLock(uri):
+        scratch = scratch_for(uri)
+        shutil.rmtree(scratch, ignore_errors=True)
+        local_out = scratch / "out"
+        if old is not None:  # run_filter decides "already done" / "--overwrite needed" from these two
+            local_out.mkdir(parents=True)
+            fs, p = _fs(uri)
+            for r in (MANIFEST, "filter_report.json"):
+                with contextlib.suppress(FileNotFoundError):
+                    fs.get_file(f"{p}/{r}", str(local_out / r))
+            with contextlib.suppress(OSError, ValueError):  # only what was fetched is there to replace
+                m = json.loads((local_out / MANIFEST).read_text())
+                m["files"] = sorted(x.name for x in local_out.iterdir())
+                (local_out / MANIFEST).write_text(json.dumps(m))
+        try:
+            rep = run_filter(qlocal, local_out, dataclasses.replace(cfg, hardlink=False), catalog=catalog,
+                             sources=srcs, recipe=recipe, overwrite=overwrite)
+            if rep.get("already_done"):
+                return rep
+            old_files = set((old or {}).get("files") or [])
+            if old is not None:  # still ours while the new files go up
+                claimed = scratch / "claimed.json"
+                claimed.write_text(json.dumps({**old, "status": "claimed"}))
+                publish(claimed, f"{uri}/{MANIFEST}")
+            new = publish_tree(local_out, uri)
+            remove(uri, old_files - set(new))
+            return rep
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)

@@ -44,6 +44,9 @@ if ThreadedMotoServer is not None:
 def s3_server():
     if ThreadedMotoServer is None:
         pytest.skip(_MISSING)
+    import logging
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=PORT, verbose=False)
     server.start()
     try:
