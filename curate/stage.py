@@ -287,6 +287,8 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     note = {"stage": stage.name, "out": out, "done": len(results), "total": len(ids)}
     _PROGRESS.append(note)
 
+    kill_after = int(os.environ.get("CURATE_STAGE_KILL_AFTER_UNITS") or 0)  # test hook: a SIGKILL mid-stage
+
     def on_result(r: UnitResult) -> None:
         _record(stage, r)
         if r.ok:
@@ -294,6 +296,10 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
             results[r.unit_id] = r
         else:
             failed.append(r)
+        if kill_after and note["done"] - len(done) >= kill_after:
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
 
     if pending and not stopped:
         init_ray()

@@ -2,6 +2,8 @@
 same run on local paths; a run killed part-way and rerun against the bucket gives them too."""
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -95,7 +97,6 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     assert_same(tables(loc), tables(got))
     assert_same(filtered(loc), filtered(got))
     # the manifests: done, listing exactly the keys in the bucket (the ledger included)
-    import json
 
     for stage in ("ingest", "quality"):
         m = json.loads((got / stage / "_manifest.json").read_text())
@@ -105,3 +106,51 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     # a rerun has nothing to do: the ledger in the bucket says every unit is done
     out = CliRunner().invoke(main, ["ingest", str(tmp_path / "r.yaml")]).output
     assert "already done" in out
+
+
+def _cli(args, env_extra=None, timeout=300):
+    env = {**os.environ, "PYTHONPATH": str(REPO), **(env_extra or {})}
+    env.pop("RAY_ADDRESS", None)
+    p = subprocess.Popen([sys.executable, "-m", "curate.cli", "--num-cpus", "2", *map(str, args)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)  # Ray's processes of a killed driver too
+    return p.returncode, err
+
+
+@pytest.mark.slow
+def test_kill_and_rerun_against_the_bucket(tmp_path, bucket, dataset, checkpoint, ray_local):
+    """SIGKILL after some units of ingest and of score (test hook CURATE_STAGE_KILL_AFTER_UNITS); the
+    reruns resume from the ledger in the bucket and give the tables of an uninterrupted local run."""
+    import fsspec.core
+
+    src = upload_tree(dataset["root"], f"{bucket}/datasets/ds")
+    rem = f"{bucket}/runs/killed"
+    rec = recipe(tmp_path / "r.yaml", src, rem, str(checkpoint))
+    raw = yaml.safe_load(rec.read_text())
+    raw["ingest"]["episodes_per_shard"] = 1  # 4 units
+    rec.write_text(yaml.safe_dump(raw))
+    fs, root = fsspec.core.url_to_fs(rem)
+    for stage, sub, total in (("ingest", "ingest", 4), ("score", "quality", 2)):
+        rc, err = _cli([stage, rec], {"CURATE_STAGE_KILL_AFTER_UNITS": "1"})
+        assert rc == -signal.SIGKILL, err
+        fs.invalidate_cache()
+        ledger = fs.glob(f"{root}/{sub}/_ledger/*.json")
+        assert 1 <= len(ledger) < total, ledger
+        assert not fs.exists(f"{root}/{sub}/episodes.parquet")  # not finalized
+        assert (json.loads(fs.cat(f"{root}/{sub}/_manifest.json"))["status"]) == "running"
+        rc, err = _cli([stage, rec])
+        assert rc == 0, err
+        assert f"({len(ledger)} already done)" in err
+    fs.invalidate_cache()
+    assert not [k for k in fs.find(root) if ".tmp-" in k]  # no temporary keys left
+    loc = tmp_path / "local"
+    lrec = recipe(tmp_path / "l.yaml", dataset["root"], str(loc), str(checkpoint))
+    raw["output"], raw["sources"][0]["path"] = str(loc), dataset["root"]
+    lrec.write_text(yaml.safe_dump(raw))
+    run("-q", "ingest", lrec)
+    run("-q", "score", lrec)
+    assert_same(tables(loc), tables(download_tree(rem, tmp_path / "got")))
