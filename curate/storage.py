@@ -506,9 +506,22 @@ def fetch_parts(stage, results) -> None:
 
 
 def worker_scratch(stage) -> None:
-    """Inside an actor: the stage writes its units under this actor's own temporary folder (no
-    output folder shared with the driver or the other nodes)."""
-    stage.out_dir = Path(tempfile.mkdtemp(prefix="curate-unit-"))
+    """Inside an actor: the stage writes its units under this actor's own temporary folder
+    (``$CURATE_WORKER_SCRATCH`` or the temp dir; no output folder shared with the driver or the
+    other nodes). Folders of actors that are gone (same host) are removed first."""
+    base = Path(os.environ.get("CURATE_WORKER_SCRATCH") or tempfile.gettempdir())
+    base.mkdir(parents=True, exist_ok=True)
+    host = re.sub(r"[^A-Za-z0-9.-]", "_", socket.gethostname())
+    for d in base.glob(f"curate-unit-{host}-*"):
+        with contextlib.suppress(ValueError, IndexError):
+            pid = int(d.name[len(f"curate-unit-{host}-"):].split("-")[0])
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                shutil.rmtree(d, ignore_errors=True)
+            except PermissionError:
+                pass
+    stage.out_dir = Path(tempfile.mkdtemp(prefix=f"curate-unit-{host}-{os.getpid()}-", dir=base))
 
 
 def publish_unit(stage, result):

@@ -252,10 +252,15 @@ class ScoreWorker(Worker):
         self.device = torch.device(dev)
         if self.device.type == "cpu":  # the CPUs Ray gave this actor (more when it runs alone)
             torch.set_num_threads(max(1, int(stage.actor_cpus or stage.cpus_per_worker)))
-        if getattr(stage, "checkpoint_uri", None):  # this node's cached copy (the same path on every node)
+        if getattr(stage, "checkpoint_uri", None):  # this node's cached copy ($CURATE_CACHE of this node)
             from ..storage import local_copy
 
-            stage.checkpoint = local_copy(stage.checkpoint_uri, siblings=("encoders",))
+            was, stage.checkpoint = stage.checkpoint, local_copy(stage.checkpoint_uri, siblings=("encoders",))
+            for attr in ("vae_spec", "text_spec"):  # bundled encoders: beside this node's copy
+                spec = getattr(stage, attr)
+                if isinstance(spec, dict) and str(spec.get("dir", "")).startswith(str(was.parent)):
+                    setattr(stage, attr, {**spec, "dir": str(stage.checkpoint.parent) +
+                                          str(spec["dir"])[len(str(was.parent)):]})
         if stage.cnn:
             from ..models import cnn_value
 
