@@ -226,6 +226,7 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
         dest = cache_root() / _key(uri, info.get("ETag") or info.get("size")) / name
         if not dest.is_file():
             _download_all([(p, dest)], fs)
+            _read_only(dest.parent)
         return dest
     inc = tuple(include) if include is not None else None
     objs = {r: v for r, v in listing(uri).items() if inc is None or r.startswith(inc) or r in inc}
@@ -623,3 +624,12 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
             return rep
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def weights_file(info: dict) -> Path:
+    """The external weights an encoder config names: its local path, or (not on this node) a
+    cached copy of the object it was taken from (``weights_uri``)."""
+    p = Path(str(info.get("weights_path")))
+    if p.exists() or not info.get("weights_uri"):
+        return p
+    return local_copy(info["weights_uri"])

@@ -102,7 +102,10 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
     cfg = get_vae_config(name)
     info = {"preset": name, "vae_config": cfg.to_dict(), "vae_mode": vae_mode, "seed": int(seed)}
     if model.get("vae_path"):
-        src = Path(model["vae_path"])
+        from .storage import is_remote, local_copy
+
+        uri = str(model["vae_path"]) if is_remote(model["vae_path"]) else None
+        src = local_copy(uri) if uri else Path(model["vae_path"])  # s3://…: a cached read-only copy
         own = src / "config.json" if src.is_dir() else src.parent / "config.json"
         pre = json.loads(own.read_text()) if own.exists() else {}
         if "vae_config" in pre:  # a `curate pretrain vae` folder (or its weights): its own architecture
@@ -113,6 +116,9 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
             if src.is_dir():
                 src = src / pre.get("weights", "model.safetensors")
         info.update(weights_path=str(src.resolve()), weights_sha256=file_sha256(src))
+        if uri:  # another node fetches it into its own cache (storage.weights_file)
+            root = local_copy(uri)
+            info["weights_uri"] = f"{uri.rstrip('/')}/{src.relative_to(root).as_posix()}" if root.is_dir() else uri
         if src.stat().st_size <= COPY_WEIGHTS_MAX:  # small: copied, so the folder is self-contained
             with atomic.atomic_path(d / ("model" + src.suffix)) as tmp:
                 shutil.copyfile(src, tmp)
@@ -135,7 +141,12 @@ def load_vae(vae_dir: str | Path, device="cpu"):
     d = Path(vae_dir)
     info = json.loads((d / "config.json").read_text())
     cfg = VAEConfig(**info["vae_config"])
-    path = info["weights_path"] if info["weights"] == "external" else d / info["weights"]
+    if info["weights"] == "external":
+        from .storage import weights_file
+
+        path = weights_file(info)
+    else:
+        path = d / info["weights"]
     return WanVAE.from_pretrained(path, cfg, device=device), info
 
 

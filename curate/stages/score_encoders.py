@@ -53,9 +53,16 @@ def check_vae_spec(spec, bundled: Path | None = None) -> None:
         if info is not None:
             cfg = VAEConfig(**info["vae_config"])
             d = Path(spec["dir"])
-            path = Path(info["weights_path"]) if info.get("weights") == "external" else d / info["weights"]
+            if info.get("weights") == "external":
+                from ..storage import weights_file
+
+                path = weights_file(info)
+            else:
+                path = d / info["weights"]
         elif spec.get("path"):
-            cfg, path = get_vae_config(spec.get("preset", "wan2.2-vae")), Path(spec["path"])
+            from ..storage import local_copy
+
+            cfg, path = get_vae_config(spec.get("preset", "wan2.2-vae")), local_copy(spec["path"])
         else:
             get_vae_config(spec.get("preset", "wan2.2-vae"))
             return  # a random preset: nothing to read

@@ -137,12 +137,15 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     table = read_table(out / "encoders" / "text")
     text_dim = next(iter(table.values())).shape[-1]
     cfg = build_model_config(recipe, text_dim, device.type)
+    from ..storage import local_copy
+
+    wan_dir = local_copy(m_cfg["wan_dir"]) if m_cfg["wan_dir"] else None  # s3://…: a cached read-only copy
     if cfg.video_init == "wan":
         from .pretrain import check_wan_dir_encoders
 
-        check_wan_dir_encoders(m_cfg["wan_dir"], meta)
+        check_wan_dir_encoders(wan_dir, meta)
     torch.manual_seed(seed)
-    model = build_wvm(cfg, wan_dir=m_cfg["wan_dir"], device=device)
+    model = build_wvm(cfg, wan_dir=wan_dir, device=device)
     step, epoch, pos, opt_sd = 0, 0, 0, None
     ck = load_latest(out)
     if ck is not None:

@@ -1,0 +1,130 @@
+"""The URI layer against the S3 server: publish, cached copies, output ownership in a bucket, and
+model weights (model.vae_path) from a bucket."""
+from __future__ import annotations
+
+import fsspec.core
+import pytest
+
+from curate import storage
+from curate.outputs import OutputRefused
+from tests.s3.conftest import upload_tree
+
+
+def _put(uri: str, data: bytes) -> None:
+    fs, p = fsspec.core.url_to_fs(uri)
+    fs.pipe_file(p, data)
+    fs.invalidate_cache()
+
+
+def test_uri_helpers(tmp_path, bucket):
+    assert storage.is_remote(f"{bucket}/x") and not storage.is_remote(tmp_path) and not storage.is_remote("file:///a")
+    assert storage.join(bucket, "a", "b") == f"{bucket}/a/b"
+    f = tmp_path / "f.bin"
+    f.write_bytes(b"x" * 1000)
+    storage.publish(f, f"{bucket}/out/f.bin")
+    assert storage.listing(f"{bucket}/out").keys() == {"f.bin"}  # the temporary key is gone
+    a = storage.local_copy(f"{bucket}/out/f.bin")
+    assert a.read_bytes() == b"x" * 1000 and storage.local_copy(f"{bucket}/out/f.bin") == a  # cached
+    _put(f"{bucket}/out/f.bin", b"changed")
+    b = storage.local_copy(f"{bucket}/out/f.bin")
+    assert b != a and b.read_bytes() == b"changed"  # keyed by ETag: a new object, a new copy
+    assert not b.stat().st_mode & 0o222  # read-only
+
+
+def test_checkpoint_copy_brings_its_encoders(tmp_path, bucket):
+    (tmp_path / "train" / "final").mkdir(parents=True)
+    (tmp_path / "train" / "final" / "config.json").write_text("{}")
+    (tmp_path / "train" / "encoders" / "vae").mkdir(parents=True)
+    (tmp_path / "train" / "encoders" / "vae" / "config.json").write_text("{}")
+    (tmp_path / "train" / "step_5").mkdir()
+    (tmp_path / "train" / "step_5" / "big.bin").write_bytes(b"0" * 100)
+    upload_tree(tmp_path / "train", f"{bucket}/train")
+    ck = storage.local_copy(f"{bucket}/train/final", siblings=("encoders",))
+    assert (ck / "config.json").is_file() and (ck.parent / "encoders" / "vae" / "config.json").is_file()
+    assert not (ck.parent / "step_5").exists()  # only the checkpoint and its encoders
+
+
+def test_output_ownership_in_a_bucket(bucket):
+    _put(f"{bucket}/users/notes.txt", b"mine")
+    with pytest.raises(OutputRefused, match="curate did not write it"):
+        storage.preflight_remote(f"{bucket}/users", "ingest", [], overwrite=True, config_hash="x")
+    _put(f"{bucket}/q/_manifest.json", b'{"stage": "score", "config_hash": "a", "files": ["_manifest.json"]}')
+    with pytest.raises(OutputRefused, match="not ingest output"):
+        storage.preflight_remote(f"{bucket}/q", "ingest", [], overwrite=True, config_hash="x")
+    with pytest.raises(OutputRefused, match="another configuration"):
+        storage.preflight_remote(f"{bucket}/q", "score", [], overwrite=False, config_hash="b")
+    with pytest.raises(OutputRefused, match="inside or contains"):
+        storage.preflight_remote(f"{bucket}/src/out", "ingest", [("source", f"{bucket}/src")], overwrite=False,
+                                 config_hash="b")
+
+
+def test_overwrite_deletes_only_listed_keys(tmp_path, bucket, ray_local):
+    """--overwrite of a stage output in a bucket: the keys its manifest lists go, a user's key stays."""
+    from curate.stage import Plan, RunOptions, Stage, Unit, UnitResult, Worker, run_stage
+
+    class W(Worker):
+        def __init__(self, stage):
+            self.stage = stage
+
+        def run(self, unit):
+            (self.stage.out_dir / "parts").mkdir(parents=True, exist_ok=True)
+            (self.stage.out_dir / "parts" / f"{unit.id}.txt").write_text(unit.payload)
+            return UnitResult(unit.id, ok=True, items_ok=1, outputs=[f"parts/{unit.id}.txt"])
+
+    class S(Stage):
+        name = "toy"
+        owned_outputs = ("parts",)
+
+        def __init__(self, out, n):
+            super().__init__(out)
+            self.n = n
+
+        def config(self):
+            return {"n": self.n}
+
+        def plan(self):
+            return Plan([Unit(f"u{i}", f"p{i}") for i in range(self.n)])
+
+        def make_worker(self):
+            return W(self)
+
+    out = f"{bucket}/toy"
+    rep = run_stage(S(out, 3), RunOptions(quiet=True))
+    assert rep.exit_code == 0 and rep.units_ok == 3
+    keys = storage.listing(out)
+    assert {"parts/u0.txt", "parts/u1.txt", "parts/u2.txt", "_manifest.json", "errors.parquet"} <= keys.keys()
+    assert not any(storage.is_temp_key(k) for k in keys) and "_lock.json" not in keys
+    assert run_stage(S(out, 3), RunOptions(quiet=True)).units_skipped == 3  # the ledger in the bucket
+    _put(f"{out}/parts/user.txt", b"not curate's")
+    with pytest.raises(OutputRefused, match="another configuration"):
+        run_stage(S(out, 2), RunOptions(quiet=True))
+    rep = run_stage(S(out, 2), RunOptions(quiet=True, overwrite=True))
+    assert rep.units_ok == 2 and rep.units_skipped == 0
+    keys = storage.listing(out)
+    assert "parts/user.txt" in keys and "parts/u2.txt" not in keys and "parts/u0.txt" in keys
+
+
+def test_vae_path_from_a_bucket(tmp_path, bucket, monkeypatch):
+    import torch
+
+    from curate import textstore
+
+    textstore.save_vae(tmp_path / "pre", {"vae": "vae-small"}, 3, "window")  # a `curate pretrain vae`-like folder
+    uri = upload_tree(tmp_path / "pre", f"{bucket}/models/vae")
+    ref, _ = textstore.load_vae(tmp_path / "pre")
+    for limit, d in ((1 << 40, "copied"), (0, "external")):  # small weights are copied, big ones referenced
+        monkeypatch.setattr(textstore, "COPY_WEIGHTS_MAX", limit)
+        info = textstore.save_vae(tmp_path / d, {"vae": "vae-small", "vae_path": uri}, 0, "window")
+        assert info["weights"] == ("external" if limit == 0 else "model.safetensors")
+        vae, _ = textstore.load_vae(tmp_path / d)
+        for a, b in zip(ref.state_dict().values(), vae.state_dict().values()):
+            assert torch.equal(a, b)
+    # another node: the cached path is not there; the config's weights_uri brings it back
+    import json
+    import shutil
+
+    info = json.loads((tmp_path / "external" / "config.json").read_text())
+    assert info["weights_uri"] == f"{uri}/model.safetensors"
+    shutil.rmtree(storage.cache_root())
+    vae, _ = textstore.load_vae(tmp_path / "external")
+    assert torch.equal(next(iter(vae.state_dict().values())), next(iter(ref.state_dict().values())))
