@@ -128,6 +128,8 @@ class Stage:
     owned_outputs: ClassVar[tuple[str, ...]] = ()
     # output in a bucket (curate.storage): the unit outputs under these prefixes that finalize() reads
     finalize_reads: ClassVar[tuple[str, ...]] = ()
+    # ... and the files under these prefixes that plan() writes and the workers read
+    worker_reads: ClassVar[tuple[str, ...]] = ()
     remote_out: str | None = None
 
     def __init__(self, out_dir: str | os.PathLike):
@@ -261,7 +263,10 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     t0 = time.monotonic()
     out = stage.out_dir
     stage.slots = _slots(stage, opts, _resources()[0])
+    before = snapshot(stage) if stage.remote_out else {}
     plan = stage.plan()
+    if stage.remote_out:  # files plan() wrote (encode: the saved encoders) go up before any worker starts
+        publish_changed(stage, before)
     ids = [u.id for u in plan.units]
     if len(set(ids)) != len(ids):
         raise StageError(f"{stage.name}: duplicate unit ids in the plan")

@@ -523,6 +523,14 @@ def worker_scratch(stage) -> None:
             except PermissionError:
                 pass
     stage.out_dir = Path(tempfile.mkdtemp(prefix=f"curate-unit-{host}-{os.getpid()}-", dir=base))
+    reads = tuple(getattr(stage, "worker_reads", ()) or ())
+    if reads:  # what the driver's plan() wrote and the workers load (encode: the saved encoders)
+        fs, p = _fs(stage.remote_out)
+        for rel in listing(stage.remote_out):
+            if rel.startswith(reads) and not is_temp_key(rel):
+                dest = stage.out_dir / rel
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                fs.get_file(f"{p}/{rel}", str(dest))
 
 
 def publish_unit(stage, result):

@@ -101,11 +101,17 @@ def read_progress_labels(path: str | Path) -> dict[int, np.ndarray]:
 class EncodeStage(Stage):
     name = "encode"
     owned_outputs = ("shards", "vae", "text", "encoded.parquet", "errors.parquet")
+    worker_reads = ("vae/", "text/encoder/")  # written by plan(); an actor with its own scratch fetches them
 
     def __init__(self, out_dir, recipe: dict, ingest_dir):
         super().__init__(out_dir)
         self.recipe = recipe
-        self.ingest_dir = Path(ingest_dir)
+        from ..storage import is_remote
+
+        # an ingest folder in a bucket: its catalog and manifest through a local copy, taken when first
+        # needed (the stage is built before `curate ingest` writes them)
+        self.ingest_uri = str(ingest_dir).rstrip("/") if is_remote(ingest_dir) else None
+        self._ingest_dir = None if self.ingest_uri else Path(ingest_dir)
         self.enc = encode_config(recipe)
         self.models = encoder_config(recipe)
         self.seed = int(recipe.get("seed", 0))
@@ -125,7 +131,15 @@ class EncodeStage(Stage):
     def guarded_paths(self) -> list:
         from .ingest import source_roots
 
-        return [("ingest folder", self.ingest_dir)] + source_roots(self.recipe)
+        return [("ingest folder", self.ingest_uri or self.ingest_dir)] + source_roots(self.recipe)
+
+    @property
+    def ingest_dir(self) -> Path:
+        if self._ingest_dir is None:
+            from ..storage import local_copy
+
+            self._ingest_dir = local_copy(self.ingest_uri, include=("episodes.parquet", "_manifest.json"))
+        return self._ingest_dir
 
     def config(self) -> dict:
         enc = {k: v for k, v in self.enc.items() if k not in ("gpus_per_worker", "cpus_per_worker", "max_workers")}
@@ -181,7 +195,7 @@ class EncodeStage(Stage):
         tasks = {r["task_key"]: r["task"] for r in ok}
         units.append(Unit("text", {"kind": "text", "tasks": dict(sorted(tasks.items()))}, weight=1))
         self._planned = chosen
-        inputs = {"ingest": str(self.ingest_dir), **self._save_encoders()}
+        inputs = {"ingest": self.ingest_uri or str(self.ingest_dir), **self._save_encoders()}
         man = self.ingest_dir / "_manifest.json"
         if man.exists():
             inputs["ingest_config_hash"] = json.loads(man.read_text()).get("config_hash")
@@ -272,15 +286,20 @@ class EncodeWorker(Worker):
         writer = BoundedShardWriter(st.out_dir / "shards", unit.id, enc["shard_max_samples"],
                                     int(float(enc["shard_max_mb"]) * (1 << 20)))
         seen = set()
+        frames_dir = st.ingest_dir / "frames" if not st.ingest_uri else None
+        if frames_dir is None:  # a bucket: this unit's shard, downloaded once per node
+            from ..storage import local_copy
+
+            frames_dir = local_copy(f"{st.ingest_uri}/frames", include=[unit.payload["shard"]])
         try:
-            for s in iter_samples(st.ingest_dir / "frames" / unit.payload["shard"]):
+            for s in iter_samples(frames_dir / unit.payload["shard"]):
                 key = s["__key__"]
                 if key not in wanted:
                     continue
                 seen.add(key)
                 ep = wanted[key]
                 try:
-                    shard_path = st.ingest_dir / "frames" / unit.payload["shard"]
+                    shard_path = frames_dir / unit.payload["shard"]
                     meta = sample_meta(s, shard_path)
                     frames = decode_frames(s["frames.safetensors"], where=shard_path)
                     T = len(frames)

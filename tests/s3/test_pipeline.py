@@ -154,3 +154,31 @@ def test_kill_and_rerun_against_the_bucket(tmp_path, bucket, dataset, checkpoint
     run("-q", "ingest", lrec)
     run("-q", "score", lrec)
     assert_same(tables(loc), tables(download_tree(rem, tmp_path / "got")))
+
+
+@pytest.mark.slow
+def test_ingest_with_encode_bucket_equals_local(tmp_path, bucket, dataset, ray_local):
+    """`curate ingest --encode` (a random VAE, as in tests/encode) into a bucket: the encode stage's
+    workers fetch the saved encoders from the bucket and read the frame store from it."""
+    import hashlib
+
+    src = upload_tree(dataset["root"], f"{bucket}/datasets/ds")
+    loc, rem = tmp_path / "local", f"{bucket}/runs/enc"
+    for rec, out, s in ((tmp_path / "l.yaml", loc, dataset["root"]), (tmp_path / "r.yaml", rem, src)):
+        recipe(rec, str(s), str(out), "unused")
+        run("-q", "ingest", rec, "--encode")
+    got = download_tree(rem, tmp_path / "got")
+
+    def encoded(root: Path) -> dict:
+        d = {"encoded": pl.read_parquet(root / "encode" / "encoded.parquet")}
+        for p in sorted((root / "encode").rglob("*")):
+            if p.is_file() and p.suffix in (".tar", ".safetensors"):
+                d[p.relative_to(root).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
+        index = json.loads((root / "encode" / "shards" / "index.json").read_text())
+        index.pop("config_hash")  # hashes the source paths (local vs s3://)
+        d["index"] = json.dumps(index, sort_keys=True)
+        return d
+
+    a, b = encoded(loc), encoded(got)
+    assert any(k.endswith(".tar") for k in a) and any(k.startswith("encode/text/") for k in a)
+    assert_same(a, b)
