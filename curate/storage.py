@@ -411,6 +411,25 @@ class RemoteLock:
 
 def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_hash: str | None,
                      lock: bool = True) -> dict | None:
+    """:func:`curate.outputs.preflight` on the bucket (nothing written); a bucket that cannot be
+    reached (credentials, endpoint) is one line, before Ray starts."""
+    from .errors import CurateError
+    from .outputs import OutputRefused
+
+    try:
+        return _preflight_remote(uri, stage, guarded, overwrite=overwrite, config_hash=config_hash, lock=lock)
+    except (OutputRefused, CurateError):
+        raise
+    except Exception as exc:
+        from .stage import StageError
+
+        raise StageError(f"{uri}: the output cannot be checked ({type(exc).__name__}: "
+                         f"{(str(exc).splitlines() or [''])[0]}); check AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / "
+                         "AWS_ENDPOINT_URL and the bucket") from exc
+
+
+def _preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_hash: str | None,
+                      lock: bool = True) -> dict | None:
     from .outputs import OutputRefused
 
     check_remote_location(uri, guarded)

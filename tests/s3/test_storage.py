@@ -128,3 +128,22 @@ def test_vae_path_from_a_bucket(tmp_path, bucket, monkeypatch):
     shutil.rmtree(storage.cache_root())
     vae, _ = textstore.load_vae(tmp_path / "external")
     assert torch.equal(next(iter(vae.state_dict().values())), next(iter(ref.state_dict().values())))
+
+
+def test_cli_refuses_before_ray(tmp_path, bucket):
+    """A source URI with nothing behind it, or an output prefix curate did not write: one line, exit 2,
+    before Ray starts."""
+    from click.testing import CliRunner
+
+    from curate.cli import main
+
+    r = CliRunner().invoke(main, ["ingest", "--source", f"lerobot:{bucket}/nothing", "--out", f"{bucket}/o",
+                                  "--no-encode"])
+    assert r.exit_code == 2 and "no source can be read" in r.output and "no such object or prefix" in r.output
+    assert "Traceback" not in r.output
+    _put(f"{bucket}/users/ingest/notes.txt", b"mine")
+    _put(f"{bucket}/ds/meta/info.json", b"{}")
+    r = CliRunner().invoke(main, ["ingest", "--source", f"lerobot:{bucket}/ds", "--out", f"{bucket}/users",
+                                  "--no-encode"])
+    assert r.exit_code == 2 and "curate did not write it" in r.output, r.output
+    assert "Started a local Ray" not in r.output
