@@ -228,8 +228,7 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
             _download_all([(p, dest)], fs)
             _read_only(dest.parent)
         return dest
-    inc = tuple(include) if include is not None else None
-    objs = {r: v for r, v in listing(uri).items() if inc is None or r.startswith(inc) or r in inc}
+    objs = _objects(uri, include)
     parent = uri.rsplit("/", 1)[0]
     sib = {s: listing(f"{parent}/{s}") for s in siblings}
     if not objs:
@@ -246,6 +245,27 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
     _read_only(top)
     (top / ".complete").write_text("")
     return dest
+
+
+def _objects(uri: str, include: Iterable[str] | None) -> dict[str, dict]:
+    """{rel: {"size", "etag"}} under ``uri``: everything, or only the ``include`` entries (a name
+    ending in ``/`` is a sub-prefix, listed on its own; another is one object) — a source's
+    metadata copy never lists its videos."""
+    if include is None:
+        return listing(uri)
+    fs, p = _fs(uri)
+    out: dict[str, dict] = {}
+    for inc in include:
+        if inc.endswith("/"):
+            out.update({f"{inc}{r}": v for r, v in listing(f"{uri}/{inc.rstrip('/')}").items()})
+            continue
+        try:
+            info = _fresh(fs, f"{p}/{inc}").info(f"{p}/{inc}")
+        except FileNotFoundError:
+            continue
+        if info.get("type") != "directory":
+            out[inc] = {"size": int(info.get("size") or 0), "etag": str(info.get("ETag") or info.get("size"))}
+    return out
 
 
 def _download_all(pairs: list[tuple[str, Path]], fs) -> None:
@@ -332,18 +352,6 @@ def owned_objects(uri: str, owned: Iterable[str]) -> dict[str, str]:
     owned = tuple(dict.fromkeys(owned))
     return {r: v["etag"] for r, v in listing(uri).items()
             if not is_temp_key(r) and any(r == o or r.startswith(o.rstrip("/") + "/") for o in owned)}
-
-
-def _ledger_listed(uri: str, objs: dict[str, dict]) -> set[str]:
-    got: set[str] = set()
-    fs, p = _fs(uri)
-    for r in objs:
-        if r.startswith(LEDGER + "/") and r.endswith(".json"):
-            got.add(r)
-            d = read_json(f"{uri}/{r}") or {}
-            outs = (d.get("result") or {}).get("outputs") if isinstance(d.get("result"), dict) else None
-            got.update(o for o in outs or [] if isinstance(o, str))
-    return got
 
 
 def check_remote_location(uri: str, guarded: Iterable[tuple[str, Any]]) -> None:
@@ -448,6 +456,8 @@ def open_remote_output(stage, *, overwrite: bool, config_hash: str, owned: Itera
     """:func:`curate.outputs.open_output` for an output in a bucket: check, lock, clear the listed
     keys on --overwrite, drop curate's stale temporary keys, wipe the local scratch folder and fill
     it with the bucket's ledger (what is done), publish a first manifest when there is none."""
+    from .outputs import ledger_files
+
     uri = stage.remote_out
     owned = tuple(dict.fromkeys([*owned, MANIFEST, LEDGER, "errors.parquet"]))
     guarded = list(stage.guarded_paths())
@@ -455,20 +465,22 @@ def open_remote_output(stage, *, overwrite: bool, config_hash: str, owned: Itera
     with RemoteLock(uri):
         m = preflight_remote(uri, stage.name, guarded, overwrite=overwrite, config_hash=config_hash, lock=False)
         objs = listing(uri)
-        if m is not None and overwrite:
-            listed = m.get("files") if isinstance(m.get("files"), list) else list(owned_objects(uri, owned))
-            gone = remove(uri, (set(listed) | _ledger_listed(uri, objs)) - {MANIFEST})
-            log.info("%s: --overwrite removed %d objects of the earlier %s run", uri, len(gone), stage.name)
-            m, objs = None, listing(uri)
-        remove(uri, [r for r in objs if is_temp_key(r)])
         scratch = Path(stage.out_dir)
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
         fs, p = _fs(uri)
-        for r in objs:  # the ledger decides what is done
+        for r in objs:  # the ledger decides what is done: read from the local copy
             if r.startswith(LEDGER + "/") and r.endswith(".json"):
                 (scratch / LEDGER).mkdir(exist_ok=True)
                 fs.get_file(f"{p}/{r}", str(scratch / r))
+        led = ledger_files(scratch)
+        if m is not None and overwrite:
+            listed = m.get("files") if isinstance(m.get("files"), list) else list(owned_objects(uri, owned))
+            gone = remove(uri, (set(listed) | led) - {MANIFEST})
+            log.info("%s: --overwrite removed %d objects of the earlier %s run", uri, len(gone), stage.name)
+            shutil.rmtree(scratch / LEDGER, ignore_errors=True)
+            m, objs = None, listing(uri)
+        remove(uri, [r for r in objs if is_temp_key(r)])
         if m is None:
             before = owned_objects(uri, owned)
             (scratch / MANIFEST).write_text(json.dumps({"stage": stage.name, "status": "claimed",
@@ -479,7 +491,7 @@ def open_remote_output(stage, *, overwrite: bool, config_hash: str, owned: Itera
             listed = m.get("files")
             now = owned_objects(uri, owned)
             ours = set(listed) if isinstance(listed, list) else set(now)
-            ours |= _ledger_listed(uri, objs) | {MANIFEST}
+            ours |= led | {MANIFEST}
             claim = RemoteClaim(uri, owned, sorted(r for r in ours if r in now),
                                 {r: et for r, et in now.items() if r not in ours})
         try:
