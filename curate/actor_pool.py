@@ -71,10 +71,14 @@ class _UnitActor:
         self.worker.report = rep
         try:
             r = _run_unit_guarded(self.worker, unit, self.stage.name)
-            if getattr(self.stage, "remote_out", None):
+            if getattr(self.stage, "remote_out", None):  # an object store: the unit's files go up now
                 from .storage import publish_unit
 
-                r = publish_unit(self.stage, r)
+                try:
+                    publish_unit(self.stage, r)
+                except Exception as exc:
+                    r.ok = False
+                    r.errors.append(ErrorRow.from_exception(unit.id, self.stage.name, exc))
             return r
         finally:
             rep.flush()

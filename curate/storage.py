@@ -429,7 +429,7 @@ def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_h
     except (OutputRefused, CurateError):
         raise
     except Exception as exc:
-        from .stage import StageError
+        from .errors import StageError
 
         raise StageError(f"{uri}: the output cannot be checked ({type(exc).__name__}: "
                          f"{(str(exc).splitlines() or [''])[0]}); check AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / "
@@ -564,23 +564,17 @@ def worker_scratch(stage) -> None:
                 fs.get_file(f"{p}/{rel}", str(dest))
 
 
-def publish_unit(stage, result):
+def publish_unit(stage, result) -> None:
     """Inside an actor, after a unit: its outputs to the bucket (:func:`publish`), the local copies
-    removed. A failed upload fails the unit (it reruns next time: the ledger does not record it)."""
-    from .stage import ErrorRow
-
+    removed. Raises when an upload fails (the actor then fails the unit: the ledger does not record
+    it, so it reruns next time)."""
     if not result.ok:
-        return result
-    try:
-        for rel in result.outputs:
-            local = Path(stage.out_dir) / rel
-            if local.is_file():
-                publish(local, f"{stage.remote_out}/{rel}")
-                local.unlink()
-    except Exception as exc:
-        result.ok = False
-        result.errors.append(ErrorRow.from_exception(result.unit_id, stage.name, exc))
-    return result
+        return
+    for rel in result.outputs:
+        local = Path(stage.out_dir) / rel
+        if local.is_file():
+            publish(local, f"{stage.remote_out}/{rel}")
+            local.unlink()
 
 
 # ============================================================================ curate filter
