@@ -162,6 +162,8 @@ def test_ingest_with_encode_bucket_equals_local(tmp_path, bucket, dataset, ray_l
     workers fetch the saved encoders from the bucket and read the frame store from it."""
     import hashlib
 
+    import torch
+
     src = upload_tree(dataset["root"], f"{bucket}/datasets/ds")
     loc, rem = tmp_path / "local", f"{bucket}/runs/enc"
     for rec, out, s in ((tmp_path / "l.yaml", loc, dataset["root"]), (tmp_path / "r.yaml", rem, src)):
@@ -172,8 +174,17 @@ def test_ingest_with_encode_bucket_equals_local(tmp_path, bucket, dataset, ray_l
     def encoded(root: Path) -> dict:
         d = {"encoded": pl.read_parquet(root / "encode" / "encoded.parquet")}
         for p in sorted((root / "encode").rglob("*")):
-            if p.is_file() and p.suffix in (".tar", ".safetensors"):
+            if p.is_file() and p.suffix == ".tar":
                 d[p.relative_to(root).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
+            elif p.is_file() and p.suffix == ".safetensors":  # tensors + metadata (its header order is random)
+                from safetensors import safe_open
+
+                h = hashlib.sha256()
+                with safe_open(str(p), "pt") as f:
+                    h.update(json.dumps(f.metadata(), sort_keys=True).encode())
+                    for k in sorted(f.keys()):
+                        h.update(k.encode() + f.get_tensor(k).view(-1).view(torch.uint8).numpy().tobytes())
+                d[p.relative_to(root).as_posix()] = h.hexdigest()
         index = json.loads((root / "encode" / "shards" / "index.json").read_text())
         index.pop("config_hash")  # hashes the source paths (local vs s3://)
         d["index"] = json.dumps(index, sort_keys=True)
