@@ -188,7 +188,7 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
 
 
 @command("report")
-@click.argument("quality_dir", type=_PathOrURI(exists=True, file_okay=False))
+@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder with metrics.json from curate bench (default: <output>/bench).")
 @click.option("--annotations", type=click.Path(exists=True, dir_okay=False), default=None,
