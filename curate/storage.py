@@ -628,6 +628,15 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
     if echo is not None:
         echo(COPY_LINE.format(compact=" (--compact: only the kept packets)" if cfg.compact else ""))
     old = inspect_remote(uri, "filter")
+    if old is not None and overwrite:  # the whole output is replaced: only when it holds nothing but its own keys
+        from .outputs import OutputRefused
+
+        listed = set(old.get("files") or [MANIFEST])
+        extra = sorted(r for r in listing(uri) if r not in listed and r != LOCK and not is_temp_key(r))
+        if extra:
+            raise OutputRefused(f"{uri}: holds {len(extra)} objects the earlier filter run did not write (e.g. "
+                                f"{extra[0]!r}); --overwrite replaces only curate's own keys: move them away or "
+                                "choose another output")
     with RemoteLock(uri):
         scratch = scratch_for(uri)
         shutil.rmtree(scratch, ignore_errors=True)

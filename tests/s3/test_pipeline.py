@@ -16,6 +16,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
+from curate import storage
 from curate.cli import main
 from tests.fixtures import write_lerobot_v30
 from tests.s3.conftest import download_tree, upload_tree
@@ -106,6 +107,17 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     # a rerun has nothing to do: the ledger in the bucket says every unit is done
     out = CliRunner().invoke(main, ["ingest", str(tmp_path / "r.yaml")]).output
     assert "already done" in out
+    assert "[already done]" in run("filter", f"{rem}/quality")  # the filter manifest in the bucket says so
+    # --overwrite replaces the filter output: its own keys only
+    from tests.s3.test_storage import _put
+
+    _put(f"{rem}/filtered/NOTES.md", b"a user's file")
+    r = CliRunner().invoke(main, ["--overwrite", "filter", f"{rem}/quality", "--top", "0.5"])
+    assert r.exit_code == 2 and "did not write" in r.output, r.output
+    storage.remove(f"{rem}/filtered", ["NOTES.md"])
+    run("--overwrite", "filter", f"{rem}/quality", "--top", "0.5")
+    m = json.loads(storage.local_copy(f"{rem}/filtered/_manifest.json").read_text())
+    assert sorted(storage.listing(f"{rem}/filtered")) == m["files"]  # nothing stale, nothing foreign
 
 
 def _cli(args, env_extra=None, timeout=300):
