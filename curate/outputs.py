@@ -403,11 +403,19 @@ def preflight(out: str | os.PathLike, stage: str, guarded: Iterable[tuple[str, s
     m = inspect_output(out, stage)
     if lock:
         OutputLock(out).check()
+    check_config(out, stage, m, overwrite=overwrite, config_hash=config_hash)
+    return m
+
+
+def check_config(out, stage: str, m: dict | None, *, overwrite: bool, config_hash: str | None,
+                 what: str = "files") -> None:
+    """Without --overwrite, an existing output (manifest ``m``) must be of this configuration
+    (also used for a bucket: ``what`` = "keys")."""
     if m is not None and not overwrite and config_hash is not None and m.get("config_hash") not in (None, config_hash):
         raise OutputRefused(f"{out}: holds {stage} output of another configuration (config hash "
                             f"{m.get('config_hash')} != {config_hash}); pass --overwrite to replace it "
-                            "(only the files its manifest lists are deleted), or choose another output folder")
-    return m
+                            f"(only the {what} its manifest lists are deleted), or choose another output"
+                            + (" folder" if what == "files" else ""))
 
 
 @contextlib.contextmanager

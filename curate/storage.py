@@ -438,16 +438,13 @@ def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_h
 
 def _preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_hash: str | None,
                       lock: bool = True) -> dict | None:
-    from .outputs import OutputRefused
+    from .outputs import check_config
 
     check_remote_location(uri, guarded)
     m = inspect_remote(uri, stage)
     if lock:
         RemoteLock(uri).check()
-    if m is not None and not overwrite and config_hash is not None and m.get("config_hash") not in (None, config_hash):
-        raise OutputRefused(f"{uri}: holds {stage} output of another configuration (config hash "
-                            f"{m.get('config_hash')} != {config_hash}); pass --overwrite to replace it "
-                            "(only the keys its manifest lists are deleted), or choose another output")
+    check_config(uri, stage, m, overwrite=overwrite, config_hash=config_hash, what="keys")
     return m
 
 
