@@ -287,6 +287,15 @@ def typed_overrides(values: dict) -> list[tuple]:
     return [(k, v) for k, v in values.items() if v is not None]
 
 
+class PathOrURI(click.Path):
+    """A local path (checked as click.Path checks it) or an object-store URI (curate.storage)."""
+
+    def convert(self, value, param, ctx):
+        from .storage import is_remote
+
+        return value if is_remote(value) else super().convert(value, param, ctx)
+
+
 recipe_argument = click.argument("recipe", required=False, type=click.Path(exists=True, dir_okay=False))
 set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                           help="Override a recipe value, e.g. --set sources[0].fps=3 (repeatable).")

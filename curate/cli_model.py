@@ -7,8 +7,8 @@ import sys
 
 import click
 
-from .cli import (Globals, _run, command, finish, load_recipe, main, recipe_argument, run_options, schema_option,
-                  set_option, start_ray, typed_overrides)
+from .cli import (Globals, PathOrURI, _run, command, finish, load_recipe, main, recipe_argument, run_options,
+                  schema_option, set_option, start_ray, typed_overrides)
 from .recipe import RecipeError
 from .stage import check_output
 
@@ -48,9 +48,9 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
 
 @command("score")
 @recipe_argument
-@click.option("--checkpoint", type=click.Path(exists=True, file_okay=False), default=None,
+@click.option("--checkpoint", type=PathOrURI(exists=True, file_okay=False), default=None,
               help="WVM checkpoint folder (recipe score.checkpoint).")
-@click.option("--ingest", "ingest_dir", type=click.Path(exists=True, file_okay=False), default=None,
+@click.option("--ingest", "ingest_dir", type=PathOrURI(exists=True, file_okay=False), default=None,
               help="Ingest output folder (default <output>/ingest).")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output root (recipe 'output'); tables go to <out>/quality.")

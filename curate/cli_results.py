@@ -9,21 +9,13 @@ from pathlib import Path
 
 import click
 
-from .cli import Globals, command, run_options, schema_option, set_option, start_ray
+from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
 
 
-class _PathOrURI(click.Path):
-    """A local path (checked as click.Path checks it) or an object-store URI (curate.storage)."""
-
-    def convert(self, value, param, ctx):
-        from .storage import is_remote
-
-        return value if is_remote(value) else super().convert(value, param, ctx)
-
 
 @command("filter")
-@click.argument("quality_dir", type=_PathOrURI(exists=True, file_okay=False))
+@click.argument("quality_dir", type=PathOrURI(exists=True, file_okay=False))
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: QUALITY_DIR/../filtered): one LeRobot v3.0 dataset per source "
                    "dataset + filter_report.json.")
@@ -51,7 +43,7 @@ class _PathOrURI(click.Path):
                     "for RA-BC, in sarm_progress; trained at full weight without RA-BC, and the filter says so; "
                     "e.g. H-1 so the last kept chunks keep their actions).")
 @click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
-@click.option("--catalog", type=_PathOrURI(exists=True), default=None,
+@click.option("--catalog", type=PathOrURI(exists=True), default=None,
               help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
                    "inputs.catalog / inputs.ingest (what curate score records), else "
                    "QUALITY_DIR/../ingest/episodes.parquet.")

@@ -199,7 +199,8 @@ class ScoreStage(Stage):
                                   "action_chunk": int(r.get("action_chunk") or H or 10)})
                 units.append(Unit(f"{ds}-{j:05d}", {"episodes": eps}, weight=len(eps)))
                 i += n
-        inputs = {"ingest": self.ingest_uri or str(self.ingest_dir), "checkpoint": self.checkpoint_uri or str(self.checkpoint),
+        inputs = {"ingest": self.ingest_uri or str(self.ingest_dir),
+                  "checkpoint": self.checkpoint_uri or str(self.checkpoint),
                   "checkpoint_hash": self.checkpoint_hash}
         return Plan(units, errors, inputs)
 

@@ -88,10 +88,11 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     src = upload_tree(dataset["root"], f"{bucket}/datasets/ds")
     ck = upload_tree(Path(checkpoint).parent, f"{bucket}/models/train") + "/final"
     loc, rem = tmp_path / "local", f"{bucket}/runs/r1"
-    for rec, out, s, c in ((tmp_path / "l.yaml", loc, dataset["root"], checkpoint), (tmp_path / "r.yaml", rem, src, ck)):
-        recipe(rec, str(s), str(out), str(c))
+    for rec, out, s, c in ((tmp_path / "l.yaml", loc, dataset["root"], checkpoint),
+                           (tmp_path / "r.yaml", rem, src, ck)):
+        recipe(rec, str(s), str(out), "unused")
         run("-q", "ingest", rec)
-        run("-q", "score", rec)
+        run("-q", "score", rec, "--checkpoint", c)  # an s3:// checkpoint on the command line
         out_f = run("filter", f"{out}/quality")
     assert "copied (uploaded), not hard-linked" in out_f
     got = download_tree(rem, tmp_path / "got")

@@ -147,3 +147,17 @@ def test_cli_refuses_before_ray(tmp_path, bucket):
                                   "--no-encode"])
     assert r.exit_code == 2 and "curate did not write it" in r.output, r.output
     assert "Started a local Ray" not in r.output
+
+
+def test_missing_checkpoint_uri_is_one_line(tmp_path, bucket):
+    import yaml
+    from click.testing import CliRunner
+
+    from curate.cli import main
+
+    rec = tmp_path / "r.yaml"
+    rec.write_text(yaml.safe_dump({"output": f"{bucket}/run", "sources": [{"name": "d", "format": "lerobot",
+                                                                         "path": f"{bucket}/d"}]}))
+    r = CliRunner().invoke(main, ["score", str(rec), "--checkpoint", f"{bucket}/models/none"])
+    assert r.exit_code == 2 and "no such object or prefix" in r.output and "Traceback" not in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
