@@ -61,9 +61,11 @@ def check_location(out: str | os.PathLike, guarded: Iterable[tuple[str, str | os
     """Refuse an output folder that is, lies inside or contains a guarded path.
 
     ``guarded``: (what, path) pairs — what is a phrase such as ``"source dataset root of 'ds'"``."""
+    from .storage import is_remote
+
     o = os.path.realpath(os.fspath(out))
     for what, p in guarded:
-        if p is None or os.fspath(p) == "":
+        if p is None or os.fspath(p) == "" or is_remote(p):  # an s3:// input is never a local folder
             continue
         r = os.path.realpath(os.fspath(p))
         if o == r:

@@ -61,3 +61,33 @@ def test_missing_source_uri_is_named_before_ray(bucket):
 
     bad = unreadable_sources({"sources": [{"name": "gone", "path": f"{bucket}/nothing-here"}]})
     assert "no such object or prefix" in bad["gone"]
+
+
+@pytest.mark.slow
+def test_ingest_from_a_bucket_into_a_local_folder(tmp_path, bucket, ray_local):
+    """Sources in a bucket, output on local disk: the catalog and frame store equal a local ingest."""
+    import polars as pl
+    import yaml
+    from click.testing import CliRunner
+
+    from curate.cli import main
+    from curate.framestore import iter_samples
+
+    ds = write_lerobot_v30(tmp_path / "ds", n_episodes=3, fps=20, lengths=[20, 30, 25], size=(32, 24),
+                           episodes_per_video_file=2)
+    uri = upload_tree(ds["root"], f"{bucket}/ds")
+    outs = {}
+    for name, path in (("local", ds["root"]), ("bucket", uri)):
+        rec = tmp_path / f"{name}.yaml"
+        rec.write_text(yaml.safe_dump({"output": str(tmp_path / name), "resolution": [32, 24],
+                                       "encode": {"enabled": False},
+                                       "sources": [{"name": "ds", "format": "lerobot", "path": str(path), "fps": 5.0}]}))
+        r = CliRunner().invoke(main, ["-q", "ingest", str(rec)])
+        assert r.exit_code == 0, r.output
+        outs[name] = tmp_path / name / "ingest"
+    a, b = (pl.read_parquet(outs[n] / "episodes.parquet") for n in ("local", "bucket"))
+    assert a.height == 3 and a.equals(b)
+    for shard in sorted((outs["local"] / "frames").glob("*.tar")):
+        sa = [(s["__key__"], s["frames.safetensors"]) for s in iter_samples(shard)]
+        sb = [(s["__key__"], s["frames.safetensors"]) for s in iter_samples(outs["bucket"] / "frames" / shard.name)]
+        assert sa == sb

@@ -161,3 +161,13 @@ def test_missing_checkpoint_uri_is_one_line(tmp_path, bucket):
     r = CliRunner().invoke(main, ["score", str(rec), "--checkpoint", f"{bucket}/models/none"])
     assert r.exit_code == 2 and "no such object or prefix" in r.output and "Traceback" not in r.output, r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_local_output_beside_bucket_inputs(tmp_path, bucket, monkeypatch):
+    """A URI among the guarded inputs is never taken for a local folder (not even below the cwd)."""
+    from curate import outputs
+
+    monkeypatch.chdir(tmp_path)
+    outputs.check_location(".", [("source dataset root of 'ds'", f"{bucket}/ds")])
+    with pytest.raises(OutputRefused):
+        outputs.check_location(tmp_path / "src" / "out", [("source", tmp_path / "src")])
