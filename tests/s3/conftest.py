@@ -6,6 +6,7 @@ workers (which inherit the environment of the raylet) reach the same endpoint.
 """
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import socket
@@ -34,6 +35,7 @@ ENDPOINT = f"http://127.0.0.1:{PORT}"
 ENV = {"AWS_ACCESS_KEY_ID": "curate-test", "AWS_SECRET_ACCESS_KEY": "curate-test", "AWS_ENDPOINT_URL": ENDPOINT,
        "AWS_DEFAULT_REGION": "us-east-1"}
 CACHE = tempfile.mkdtemp(prefix="curate-s3-cache-")  # the download cache of the driver and the Ray workers
+atexit.register(shutil.rmtree, CACHE, ignore_errors=True)  # also when no test here ran
 if ThreadedMotoServer is not None:
     os.environ.update(ENV, CURATE_CACHE=CACHE)
     os.environ.pop("AWS_ENDPOINT_URL_S3", None)
