@@ -37,6 +37,10 @@ def _run_unit_guarded(worker: Worker, unit: Unit, stage_name: str) -> UnitResult
 class _UnitActor:
     def __init__(self, stage: Stage, cpus: float | None = None, counter=None):
         stage.actor_cpus = cpus
+        if getattr(stage, "remote_out", None):  # an object-store output: this actor's own scratch folder
+            from .storage import worker_scratch
+
+            worker_scratch(stage)
         self.stage = stage
         self.counter = counter
         self.worker = None
@@ -68,7 +72,16 @@ class _UnitActor:
         rep = _Reporter(self.counter, unit.id)
         self.worker.report = rep
         try:
-            return _run_unit_guarded(self.worker, unit, self.stage.name)
+            r = _run_unit_guarded(self.worker, unit, self.stage.name)
+            if getattr(self.stage, "remote_out", None):  # an object store: the unit's files go up now
+                from .storage import publish_unit
+
+                try:
+                    publish_unit(self.stage, r)
+                except Exception as exc:
+                    r.ok = False
+                    r.errors.append(ErrorRow.from_exception(unit.id, self.stage.name, exc))
+            return r
         finally:
             rep.flush()
 

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import click
 
-from .cli import Globals, command, run_options, schema_option, set_option, start_ray
+from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
 
 
 
 @command("filter")
-@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("quality_dir", type=PathOrURI(exists=True, file_okay=False))
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: QUALITY_DIR/../filtered): one LeRobot v3.0 dataset per source "
                    "dataset + filter_report.json.")
@@ -43,7 +43,7 @@ from .stage import EXIT_USAGE, StageError
                     "for RA-BC, in sarm_progress; trained at full weight without RA-BC, and the filter says so; "
                     "e.g. H-1 so the last kept chunks keep their actions).")
 @click.option("--dataset", "datasets", multiple=True, metavar="NAME", help="Only these datasets (repeatable).")
-@click.option("--catalog", type=click.Path(exists=True), default=None,
+@click.option("--catalog", type=PathOrURI(exists=True), default=None,
               help="The ingest catalog (folder or episodes.parquet); default: QUALITY_DIR/_manifest.json "
                    "inputs.catalog / inputs.ingest (what curate score records), else "
                    "QUALITY_DIR/../ingest/episodes.parquet.")
@@ -103,8 +103,12 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
              "compact": True if compact else None}
     cfg = FilterConfig.from_section({**fsec, **{k: v for k, v in given.items() if v is not None}},
                                     datasets=tuple(datasets))
-    out = out or str(Path(quality_dir).resolve().parent / "filtered")
-    rep = run_filter(quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r, overwrite=g.overwrite)
+    from .storage import filter_anywhere, is_remote
+
+    out = out or (str(quality_dir).rstrip("/").rsplit("/", 1)[0] + "/filtered" if is_remote(quality_dir)
+                  else str(Path(quality_dir).resolve().parent / "filtered"))
+    rep = filter_anywhere(run_filter, quality_dir, out, cfg, catalog=catalog, sources=srcs, recipe=r,
+                          overwrite=g.overwrite, echo=lambda s: click.echo(s, err=True))
     k = rep.get("kappa")
     head = f"filter: {rep['rule']} ({rep['mode']})"
     if k is not None:

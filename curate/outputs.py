@@ -61,9 +61,11 @@ def check_location(out: str | os.PathLike, guarded: Iterable[tuple[str, str | os
     """Refuse an output folder that is, lies inside or contains a guarded path.
 
     ``guarded``: (what, path) pairs — what is a phrase such as ``"source dataset root of 'ds'"``."""
+    from .storage import is_remote
+
     o = os.path.realpath(os.fspath(out))
     for what, p in guarded:
-        if p is None or os.fspath(p) == "":
+        if p is None or os.fspath(p) == "" or is_remote(p):  # an s3:// input is never a local folder
             continue
         r = os.path.realpath(os.fspath(p))
         if o == r:
@@ -403,11 +405,19 @@ def preflight(out: str | os.PathLike, stage: str, guarded: Iterable[tuple[str, s
     m = inspect_output(out, stage)
     if lock:
         OutputLock(out).check()
+    check_config(out, stage, m, overwrite=overwrite, config_hash=config_hash)
+    return m
+
+
+def check_config(out, stage: str, m: dict | None, *, overwrite: bool, config_hash: str | None,
+                 what: str = "files") -> None:
+    """Without --overwrite, an existing output (manifest ``m``) must be of this configuration
+    (also used for a bucket: ``what`` = "keys")."""
     if m is not None and not overwrite and config_hash is not None and m.get("config_hash") not in (None, config_hash):
         raise OutputRefused(f"{out}: holds {stage} output of another configuration (config hash "
                             f"{m.get('config_hash')} != {config_hash}); pass --overwrite to replace it "
-                            "(only the files its manifest lists are deleted), or choose another output folder")
-    return m
+                            f"(only the {what} its manifest lists are deleted), or choose another output"
+                            + (" folder" if what == "files" else ""))
 
 
 @contextlib.contextmanager

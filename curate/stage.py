@@ -122,9 +122,19 @@ class Stage:
     actor_cpus: float | None = None  # set inside an actor: the CPUs Ray gave it
     # Paths (relative to the output folder) the stage owns; --overwrite clears them.
     owned_outputs: ClassVar[tuple[str, ...]] = ()
+    # output in a bucket (curate.storage): the unit outputs under these prefixes that finalize() reads
+    finalize_reads: ClassVar[tuple[str, ...]] = ()
+    # ... and the files under these prefixes that plan() writes and the workers read
+    worker_reads: ClassVar[tuple[str, ...]] = ()
+    remote_out: str | None = None
 
     def __init__(self, out_dir: str | os.PathLike):
-        self.out_dir = Path(out_dir)
+        from .storage import is_remote, scratch_for
+
+        # an object-store output (s3://…): the stage writes under a local scratch folder and
+        # curate.storage publishes to ``remote_out``
+        self.remote_out = str(out_dir).rstrip("/") if is_remote(out_dir) else None
+        self.out_dir = scratch_for(self.remote_out) if self.remote_out else Path(out_dir)
 
     def config(self) -> dict:
         """Everything that changes the stage's outputs; hashed into the config hash."""
@@ -184,7 +194,7 @@ class StageReport:
         s = (f"{self.stage}: {self.items_ok:,} items ok in {self.units_ok + self.units_skipped:,}/"
              f"{self.units_total:,} units ({self.units_skipped:,} already done)")
         if self.n_errors:
-            s += f", {self.n_errors:,} failed: see {self.out_dir / 'errors.parquet'}"
+            s += f", {self.n_errors:,} failed: see {self.out_dir}/errors.parquet"
         if self.stopped_early:
             s += " (stopped at the first failure: --strict)"
         if self.exit_code == EXIT_USAGE:
@@ -198,6 +208,12 @@ def check_output(stage: Stage, opts: RunOptions, config: bool = True) -> None:
     this before it starts Ray; :func:`run_stage` repeats them under the folder's lock."""
     from . import outputs
 
+    if getattr(stage, "remote_out", None):
+        from .storage import preflight_remote
+
+        preflight_remote(stage.remote_out, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
+                         config_hash=stage.config_hash() if config else None)
+        return
     outputs.preflight(stage.out_dir, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
                       config_hash=stage.config_hash() if config else None)
 
@@ -222,6 +238,12 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
     from . import outputs
 
     opts = opts or RunOptions()
+    if getattr(stage, "remote_out", None):  # an object store: the same rules over the bucket listing
+        from .storage import open_remote_output
+
+        with open_remote_output(stage, overwrite=opts.overwrite, config_hash=stage.config_hash(),
+                                owned=stage.owned_outputs) as claim:
+            return _run_claimed(stage, opts, claim)
     with outputs.open_output(stage.out_dir, stage.name, guarded=stage.guarded_paths(), overwrite=opts.overwrite,
                              config_hash=stage.config_hash(), owned=stage.owned_outputs) as claim:
         return _run_claimed(stage, opts, claim)
@@ -231,17 +253,22 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     from .actor_pool import _execute, _resources, _slots
     from .ledger import _load_done, _record, write_errors
     from .raycluster import init_ray
+    from .storage import fetch_parts, publish_changed, publish_files, snapshot
 
     t0 = time.monotonic()
     out = stage.out_dir
     stage.slots = _slots(stage, opts, _resources()[0])
+    before = snapshot(stage) if stage.remote_out else {}
     plan = stage.plan()
+    if stage.remote_out:  # files plan() wrote (encode: the saved encoders) go up before any worker starts
+        publish_changed(stage, before)
     ids = [u.id for u in plan.units]
     if len(set(ids)) != len(ids):
         raise StageError(f"{stage.name}: duplicate unit ids in the plan")
     manifest = manifests.started(stage.name, stage.config_hash(), stage.config(), plan.inputs,
                                  files=claim.prior_files)
     manifests.write(out, manifest)
+    publish_files(stage, "_manifest.json")
 
     done = _load_done(stage)
     wanted = set(ids)
@@ -256,6 +283,8 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     note = {"stage": stage.name, "out": out, "done": len(results), "total": len(ids)}
     _PROGRESS.append(note)
 
+    kill_after = int(os.environ.get("CURATE_STAGE_KILL_AFTER_UNITS") or 0)  # test hook: a SIGKILL mid-stage
+
     def on_result(r: UnitResult) -> None:
         _record(stage, r)
         if r.ok:
@@ -263,6 +292,10 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
             results[r.unit_id] = r
         else:
             failed.append(r)
+        if kill_after and note["done"] - len(done) >= kill_after:
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
 
     if pending and not stopped:
         init_ray()
@@ -272,10 +305,15 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     ordered = [results[u] for u in ids if u in results]
     for r in ordered + failed:
         errors.extend(r.errors)
+    if stage.remote_out:
+        fetch_parts(stage, ordered)
+    before = snapshot(stage) if stage.remote_out else {}
     summary = stage.finalize(ordered, errors)
     write_errors(out / "errors.parquet", errors)
+    if stage.remote_out:
+        publish_changed(stage, before)
     report = StageReport(
-        stage=stage.name, out_dir=out, units_total=len(ids),
+        stage=stage.name, out_dir=stage.remote_out or out, units_total=len(ids),
         units_ok=len(ordered) - len(set(done) & wanted), units_failed=len(failed),
         units_skipped=len(set(done) & wanted),
         items_ok=sum(r.items_ok for r in ordered), items_failed=sum(r.items_failed for r in ordered + failed),
@@ -287,4 +325,5 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
                        seconds=round(report.seconds, 3), summary=summary or {},
                        files=sorted(set(claim.listing()) | {"_manifest.json"}))
     manifests.write(out, manifest)
+    publish_files(stage, "_manifest.json")  # last: the run is done when the manifest says so
     return report
