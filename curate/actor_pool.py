@@ -38,7 +38,7 @@ class _UnitActor:
     def __init__(self, stage: Stage, cpus: float | None = None, counter=None):
         stage.actor_cpus = cpus
         if getattr(stage, "remote_out", None):  # an object-store output: this actor's own scratch folder
-            from .storage import worker_scratch
+            from .bucket import worker_scratch
 
             worker_scratch(stage)
         self.stage = stage
@@ -74,7 +74,7 @@ class _UnitActor:
         try:
             r = _run_unit_guarded(self.worker, unit, self.stage.name)
             if getattr(self.stage, "remote_out", None):  # an object store: the unit's files go up now
-                from .storage import publish_unit
+                from .bucket import publish_unit
 
                 try:
                     publish_unit(self.stage, r)

@@ -51,7 +51,7 @@ def _record(stage: Stage, result: UnitResult) -> None:
         return  # failed units are retried on the next run; their errors go to errors.parquet
     atomic.write_json(_ledger_dir(stage.out_dir, stage) / f"{result.unit_id}.json",
                       {"config_hash": stage.config_hash(), "result": result.to_json()})
-    from .storage import publish_files
+    from .bucket import publish_files
 
     publish_files(stage, f"_ledger/{result.unit_id}.json")  # in the bucket, the ledger decides what is done
 

@@ -129,7 +129,8 @@ class Stage:
     remote_out: str | None = None
 
     def __init__(self, out_dir: str | os.PathLike):
-        from .storage import is_remote, scratch_for
+        from .bucket import scratch_for
+        from .storage import is_remote
 
         # an object-store output (s3://…): the stage writes under a local scratch folder and
         # curate.storage publishes to ``remote_out``
@@ -209,7 +210,7 @@ def check_output(stage: Stage, opts: RunOptions, config: bool = True) -> None:
     from . import outputs
 
     if getattr(stage, "remote_out", None):
-        from .storage import preflight_remote
+        from .bucket import preflight_remote
 
         preflight_remote(stage.remote_out, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
                          config_hash=stage.config_hash() if config else None)
@@ -239,7 +240,7 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
 
     opts = opts or RunOptions()
     if getattr(stage, "remote_out", None):  # an object store: the same rules over the bucket listing
-        from .storage import open_remote_output
+        from .bucket import open_remote_output
 
         with open_remote_output(stage, overwrite=opts.overwrite, config_hash=stage.config_hash(),
                                 owned=stage.owned_outputs) as claim:
@@ -253,7 +254,7 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     from .actor_pool import _execute, _resources, _slots
     from .ledger import _load_done, _record, write_errors
     from .raycluster import init_ray
-    from .storage import fetch_parts, publish_changed, publish_files, snapshot
+    from .bucket import fetch_parts, publish_changed, publish_files, snapshot
 
     t0 = time.monotonic()
     out = stage.out_dir

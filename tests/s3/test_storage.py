@@ -6,6 +6,7 @@ import fsspec.core
 import pytest
 
 from curate import storage
+from curate.bucket import preflight_remote
 from curate.outputs import OutputRefused
 from tests.s3.conftest import upload_tree
 
@@ -47,14 +48,14 @@ def test_checkpoint_copy_brings_its_encoders(tmp_path, bucket):
 def test_output_ownership_in_a_bucket(bucket):
     _put(f"{bucket}/users/notes.txt", b"mine")
     with pytest.raises(OutputRefused, match="curate did not write it"):
-        storage.preflight_remote(f"{bucket}/users", "ingest", [], overwrite=True, config_hash="x")
+        preflight_remote(f"{bucket}/users", "ingest", [], overwrite=True, config_hash="x")
     _put(f"{bucket}/q/_manifest.json", b'{"stage": "score", "config_hash": "a", "files": ["_manifest.json"]}')
     with pytest.raises(OutputRefused, match="not ingest output"):
-        storage.preflight_remote(f"{bucket}/q", "ingest", [], overwrite=True, config_hash="x")
+        preflight_remote(f"{bucket}/q", "ingest", [], overwrite=True, config_hash="x")
     with pytest.raises(OutputRefused, match="another configuration"):
-        storage.preflight_remote(f"{bucket}/q", "score", [], overwrite=False, config_hash="b")
+        preflight_remote(f"{bucket}/q", "score", [], overwrite=False, config_hash="b")
     with pytest.raises(OutputRefused, match="inside or contains"):
-        storage.preflight_remote(f"{bucket}/src/out", "ingest", [("source", f"{bucket}/src")], overwrite=False,
+        preflight_remote(f"{bucket}/src/out", "ingest", [("source", f"{bucket}/src")], overwrite=False,
                                  config_hash="b")
 
 
