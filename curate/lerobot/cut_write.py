@@ -5,6 +5,7 @@ of :mod:`.cut`, which re-exports it."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,8 @@ from .meta_writer import (_list_array, hf_metadata, link_or_copy, write_episodes
 from .sidecars import write_sidecars  # stamped with the finished dataset's identity
 from .stats import aggregate
 from .stats import stats_json as strict_stats_json  # noqa: F401
+
+log = logging.getLogger(__name__)
 
 
 def _arrow_type(ft: dict) -> pa.DataType:
@@ -104,7 +107,6 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         raise CutError(f"{src.name}: read {data.num_rows} data rows, expected {M}")
     # ---- tasks: per frame where the source has task_index (LeRobot), else the episode's task;
     # compacted to the tasks used, numbered in order of first use
-    row_task_str = None
     if src.task_names is not None and "task_index" in data.column_names:
         sti = data.column("task_index").to_numpy().astype(np.int64)
         if sti.min(initial=0) < 0 or sti.max(initial=-1) >= len(src.task_names) or \
@@ -134,7 +136,6 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
     rank[np.argsort(name_first, kind="stable")] = np.arange(len(uniq_names))
     tasks = [str(x) for x in uniq_names[np.argsort(rank)]]
     row_task = rank[name_of][inv].astype(np.int64)
-    seg_task = row_task[ep_from]  # the episode's first frame's task
     T = len(tasks)
     code = row_seg * T + row_task
     change = np.empty(M, bool)
@@ -161,8 +162,10 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         if not same:
             try:
                 c = c.cast(want)
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
-                pass
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                # the source's own column is copied as it is (lerobot reads what the source wrote);
+                # say so, since info.json then declares a type the column does not have
+                log.warning("cut: column %r kept as %s (not castable to %s: %s)", k, c.type, want, exc)
         cols.append(c)
         fields.append(pa.field(k, c.type))
     for k in DEFAULT_COLUMNS:

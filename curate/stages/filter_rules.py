@@ -18,6 +18,8 @@ Rows with a NaN Δ (or an episode with a NaN quality) are never kept by a thresh
 """
 from __future__ import annotations
 
+import abc
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
@@ -54,7 +56,7 @@ class Decision:
     kappa_episodes: float | None = None
 
 
-class Rule:
+class Rule(abc.ABC):
     """One filter rule. Subclasses set ``name`` (the ``filter.rule`` value), ``subject`` (the name of
     the compared value in ``dropped.parquet`` reasons) and implement :meth:`decide`."""
 
@@ -67,12 +69,12 @@ class Rule:
     def __init__(self, cfg: "FilterConfig"):
         self.cfg = cfg
 
+    @abc.abstractmethod
     def decide(self, delta: np.ndarray, row_sel: np.ndarray, row_ep: np.ndarray | None = None,
                quality: np.ndarray | None = None, ep_sel: np.ndarray | None = None) -> Decision:
         """``delta`` (N,) per-row Δ (NaN allowed); ``row_sel`` (N,) bool: rows of the selected
         datasets (κ is computed over them); ``row_ep`` (N,) episode id per row, ``quality`` (E,) and
         ``ep_sel`` (E,) bool — given when :attr:`uses_episode_quality`."""
-        raise NotImplementedError
 
     def report_params(self) -> dict:
         """The parameters ``filter_report.json`` records (None: not used by this rule)."""
