@@ -88,7 +88,8 @@ class RemoteLock:
         self.me: dict | None = None
 
     def check(self) -> None:
-        from .outputs import OutputRefused, _alive
+        from .errors import OutputRefused
+        from .output_lock import _alive
 
         info = read_json(self.uri)
         if info and _alive(info):
@@ -97,7 +98,7 @@ class RemoteLock:
                                 f"or delete {self.uri} if that run is gone")
 
     def __enter__(self) -> "RemoteLock":
-        from .outputs import _proc_start
+        from .output_lock import _proc_start
 
         self.check()
         self.me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),

@@ -31,6 +31,10 @@ class StageError(Exception):
     ``curate.stage`` re-exports it."""
 
 
+class OutputRefused(StageError):
+    """An output folder curate will not write (location, ownership, lock): exit 2, one line."""
+
+
 class CheckpointError(CurateError):
     """A model / encoder file that cannot be used (format, header, shapes, missing)."""
 

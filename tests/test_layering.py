@@ -12,7 +12,7 @@ PKG = Path(__file__).resolve().parents[1] / "curate"
 
 # module (dotted, without "curate.") or package prefix -> floor; the longest match wins
 FLOORS = {
-    "": 0, "atomic": 0, "paths": 0, "errors": 0, "outputs": 0, "manifest": 0, "sources.errors": 0, "recipe": 0,
+    "": 0, "atomic": 0, "paths": 0, "errors": 0, "outputs": 0, "output_lock": 0, "manifest": 0, "sources.errors": 0, "recipe": 0,
     "raycluster": 0, "splits": 0, "storage": 0, "bucket": 0,
     "video": 1, "framestore": 1, "shards": 1, "lerobot": 1,
     "value": 2, "models": 2,

@@ -204,9 +204,9 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     guarded = [("input quality folder", qdir), ("catalog folder", cat_path.parent)] + [
         (f"source dataset root of {n!r}", s.get("path")) for n, s in sorted(specs.items())]
     old = _check_out(out, guarded, overwrite)
-    from .. import outputs
+    from .. import output_lock, outputs
 
-    lock = outputs.OutputLock(out, out.parent / f".{out.name}.lock.json")
+    lock = output_lock.OutputLock(out, out.parent / f".{out.name}.lock.json")
     lock.check()
     if old is not None and not overwrite:
         if old.get("config_hash") == chash and old.get("status") == "done" and (out / "filter_report.json").is_file():

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from curate import outputs
+from curate import output_lock
 
 
 def snapshot(root) -> dict[str, str]:
@@ -51,7 +51,7 @@ def dead_pid() -> int:
 
 
 def write_lock(path: Path, pid: int, host: str | None = None) -> dict:
-    info = {"pid": pid, "host": host or socket.gethostname(), "start": outputs._proc_start(pid),
+    info = {"pid": pid, "host": host or socket.gethostname(), "start": output_lock._proc_start(pid),
             "since": "2026-01-01T00:00:00Z", "nonce": "other-run", "command": "curate ingest"}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(info))

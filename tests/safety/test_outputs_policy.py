@@ -11,17 +11,17 @@ import time
 
 import pytest
 
-from curate import outputs
+from curate import output_lock, outputs
 from curate.paths import walk_inside
 from tests.safety.helpers import dead_pid, live_process, snapshot, write_lock
 
 
 def test_lock_excludes_a_second_writer_and_releases(tmp_path):
-    with outputs.OutputLock(tmp_path) as a:
+    with output_lock.OutputLock(tmp_path) as a:
         info = json.loads((tmp_path / "_lock.json").read_text())
         assert info["pid"] == os.getpid() and info["host"] == socket.gethostname() and info["start"]
         with pytest.raises(outputs.OutputRefused, match=f"pid {os.getpid()} on {socket.gethostname()}"):
-            outputs.OutputLock(tmp_path).acquire()
+            output_lock.OutputLock(tmp_path).acquire()
         assert a.info is not None
     assert not (tmp_path / "_lock.json").exists()
 
@@ -31,43 +31,43 @@ def test_live_other_host_and_fresh_torn_locks_are_respected(tmp_path):
     try:
         write_lock(tmp_path / "_lock.json", p.pid)
         with pytest.raises(outputs.OutputRefused, match=f"pid {p.pid}"):
-            outputs.OutputLock(tmp_path).acquire()
+            output_lock.OutputLock(tmp_path).acquire()
     finally:
         p.kill()
         p.wait()
     write_lock(tmp_path / "_lock.json", dead_pid(), host="another-host")  # cannot be checked: held
     with pytest.raises(outputs.OutputRefused, match="on another-host"):
-        outputs.OutputLock(tmp_path).acquire()
+        output_lock.OutputLock(tmp_path).acquire()
     (tmp_path / "_lock.json").write_text("")  # torn, but only just created: someone is writing it
     with pytest.raises(outputs.OutputRefused, match="a process that is writing it right now"):
-        outputs.OutputLock(tmp_path).acquire()
+        output_lock.OutputLock(tmp_path).acquire()
     old = os.path.getmtime(tmp_path / "_lock.json") - 60
     os.utime(tmp_path / "_lock.json", (old, old))  # torn long ago: a crash between create and write
-    with outputs.OutputLock(tmp_path):
+    with output_lock.OutputLock(tmp_path):
         assert json.loads((tmp_path / "_lock.json").read_text())["pid"] == os.getpid()
 
 
 def test_dead_zombie_and_reused_pids_are_stale(tmp_path):
     write_lock(tmp_path / "_lock.json", dead_pid())
-    with outputs.OutputLock(tmp_path):
+    with output_lock.OutputLock(tmp_path):
         pass
     z = subprocess.Popen([sys.executable, "-c", "pass"])  # exits, not reaped yet: a zombie
     deadline = time.monotonic() + 30
-    while outputs._proc_start(z.pid) not in ("zombie", None) and time.monotonic() < deadline:
+    while output_lock._proc_start(z.pid) not in ("zombie", None) and time.monotonic() < deadline:
         time.sleep(0.01)
     write_lock(tmp_path / "_lock.json", z.pid)
-    with outputs.OutputLock(tmp_path):
+    with output_lock.OutputLock(tmp_path):
         pass
     z.wait()
     info = write_lock(tmp_path / "_lock.json", os.getpid())
     info["start"] = "1"  # our pid, but another process's start time: the pid was reused
     (tmp_path / "_lock.json").write_text(json.dumps(info))
-    with outputs.OutputLock(tmp_path) as lk:
+    with output_lock.OutputLock(tmp_path) as lk:
         assert lk.info["nonce"] != "other-run"
 
 
 def test_release_never_removes_another_runs_lock(tmp_path):
-    lk = outputs.OutputLock(tmp_path).acquire()
+    lk = output_lock.OutputLock(tmp_path).acquire()
     write_lock(tmp_path / "_lock.json", os.getpid())  # replaced behind our back (nonce other-run)
     lk.release()
     assert json.loads((tmp_path / "_lock.json").read_text())["nonce"] == "other-run"
