@@ -17,6 +17,7 @@ from .errors import CurateError
 from .progress import _Progress, _ProgressCounter, _Reporter
 from .raycluster import cluster_resources
 from .stage import ErrorRow, RunOptions, Stage, StageError, Unit, UnitResult, Worker
+from .bucket import publish_unit, worker_scratch
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,6 @@ class _UnitActor:
     def __init__(self, stage: Stage, cpus: float | None = None, counter=None):
         stage.actor_cpus = cpus
         if getattr(stage, "remote_out", None):  # an object-store output: this actor's own scratch folder
-            from .bucket import worker_scratch
 
             worker_scratch(stage)
         self.stage = stage
@@ -74,7 +74,6 @@ class _UnitActor:
         try:
             r = _run_unit_guarded(self.worker, unit, self.stage.name)
             if getattr(self.stage, "remote_out", None):  # an object store: the unit's files go up now
-                from .bucket import publish_unit
 
                 try:
                     publish_unit(self.stage, r)

@@ -305,7 +305,6 @@ class PathOrURI(click.Path):
     """A local path (checked as click.Path checks it) or an object-store URI (curate.storage)."""
 
     def convert(self, value, param, ctx):
-        from .storage import is_remote
 
         return value if is_remote(value) else super().convert(value, param, ctx)
 
@@ -317,6 +316,7 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
 
 # the commands register themselves on ``main`` (imported last: they use the helpers above)
 from . import cli_data, cli_model, cli_results  # noqa: E402, F401
+from .storage import is_remote
 
 
 if __name__ == "__main__":  # pragma: no cover

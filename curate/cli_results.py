@@ -11,6 +11,8 @@ import click
 
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
+from .storage import is_remote
+from .bucket import filter_anywhere
 
 
 
@@ -103,8 +105,6 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
              "compact": True if compact else None}
     cfg = FilterConfig.from_section({**fsec, **{k: v for k, v in given.items() if v is not None}},
                                     datasets=tuple(datasets))
-    from .bucket import filter_anywhere
-    from .storage import is_remote
 
     out = out or (str(quality_dir).rstrip("/").rsplit("/", 1)[0] + "/filtered" if is_remote(quality_dir)
                   else str(Path(quality_dir).resolve().parent / "filtered"))

@@ -11,6 +11,7 @@ from typing import Iterable
 
 from . import atomic
 from .stage import ErrorRow, Stage, UnitResult
+from .bucket import publish_files
 
 ERRORS_SCHEMA_FIELDS = ("unit_id", "stage", "error_class", "message", "item")
 
@@ -51,7 +52,6 @@ def _record(stage: Stage, result: UnitResult) -> None:
         return  # failed units are retried on the next run; their errors go to errors.parquet
     atomic.write_json(_ledger_dir(stage.out_dir, stage) / f"{result.unit_id}.json",
                       {"config_hash": stage.config_hash(), "result": result.to_json()})
-    from .bucket import publish_files
 
     publish_files(stage, f"_ledger/{result.unit_id}.json")  # in the bucket, the ledger decides what is done
 

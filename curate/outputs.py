@@ -34,6 +34,7 @@ from . import atomic
 from .paths import check_relative, is_within
 from .errors import OutputRefused
 from .output_lock import LOCK, OutputLock
+from .storage import is_remote
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +54,6 @@ def check_location(out: str | os.PathLike, guarded: Iterable[tuple[str, str | os
     """Refuse an output folder that is, lies inside or contains a guarded path.
 
     ``guarded``: (what, path) pairs — what is a phrase such as ``"source dataset root of 'ds'"``."""
-    from .storage import is_remote
 
     o = os.path.realpath(os.fspath(out))
     for what, p in guarded:

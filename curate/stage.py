@@ -35,6 +35,9 @@ from . import manifest as manifests
 from .errors import StageError  # noqa: F401  (defined at the bottom floor; re-exported)
 from .manifest import config_digest
 from .progress import _PROGRESS, _Progress, progress_note, reset_progress  # noqa: F401
+from .storage import is_remote
+from .bucket import (fetch_parts, open_remote_output, preflight_remote, publish_changed, publish_files, scratch_for,
+                     snapshot)
 
 log = logging.getLogger(__name__)
 
@@ -129,8 +132,6 @@ class Stage:
     remote_out: str | None = None
 
     def __init__(self, out_dir: str | os.PathLike):
-        from .bucket import scratch_for
-        from .storage import is_remote
 
         # an object-store output (s3://…): the stage writes under a local scratch folder and
         # curate.storage publishes to ``remote_out``
@@ -210,7 +211,6 @@ def check_output(stage: Stage, opts: RunOptions, config: bool = True) -> None:
     from . import outputs
 
     if getattr(stage, "remote_out", None):
-        from .bucket import preflight_remote
 
         preflight_remote(stage.remote_out, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
                          config_hash=stage.config_hash() if config else None)
@@ -240,7 +240,6 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
 
     opts = opts or RunOptions()
     if getattr(stage, "remote_out", None):  # an object store: the same rules over the bucket listing
-        from .bucket import open_remote_output
 
         with open_remote_output(stage, overwrite=opts.overwrite, config_hash=stage.config_hash(),
                                 owned=stage.owned_outputs) as claim:
@@ -254,7 +253,6 @@ def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
     from .actor_pool import _execute, _resources, _slots
     from .ledger import _load_done, _record, write_errors
     from .raycluster import init_ray
-    from .bucket import fetch_parts, publish_changed, publish_files, snapshot
 
     t0 = time.monotonic()
     out = stage.out_dir

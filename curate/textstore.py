@@ -29,6 +29,7 @@ from . import atomic
 from .models.configs import get_vae_config
 from .models.text import TEXT_PRESETS, TextConfig, TextEncoder
 from .models.wan_vae import VAEConfig, WanVAE
+from .storage import is_remote, local_copy, weights_file
 
 COPY_WEIGHTS_MAX = 256 * 2 ** 20  # VAE weights up to this size are copied into the encode folder
 
@@ -102,7 +103,6 @@ def save_vae(vae_dir: str | Path, model: dict, seed: int, vae_mode: str) -> dict
     cfg = get_vae_config(name)
     info = {"preset": name, "vae_config": cfg.to_dict(), "vae_mode": vae_mode, "seed": int(seed)}
     if model.get("vae_path"):
-        from .storage import is_remote, local_copy
 
         uri = str(model["vae_path"]) if is_remote(model["vae_path"]) else None
         src = local_copy(uri) if uri else Path(model["vae_path"])  # s3://…: a cached read-only copy
@@ -138,7 +138,6 @@ def load_vae(vae_dir: str | Path, device="cpu"):
     info = json.loads((d / "config.json").read_text())
     cfg = VAEConfig(**info["vae_config"])
     if info["weights"] == "external":
-        from .storage import weights_file
 
         path = weights_file(info)
     else:

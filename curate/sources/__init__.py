@@ -17,6 +17,7 @@ from curate.sources.lerobot_v21 import LeRobotV21Reader
 from curate.sources.lerobot_v30 import LeRobotV30Reader
 from curate.sources.roboreward import RoboRewardReader
 from curate.sources.videofolder import VideoFolderReader
+from ..storage import is_remote
 
 __all__ = ["get_reader", "open_readers", "list_all", "FORMATS", "SourceConfig", "EpisodeRef", "ListingError",
            "SourceReader", "make_episode_key"]
@@ -57,7 +58,6 @@ def _lerobot_version(root: str) -> str:
 
 
 def get_reader(cfg: SourceConfig) -> SourceReader:
-    from curate.storage import is_remote
 
     if is_remote(cfg.path):  # s3://… (LeRobot only): metadata copied, videos read by ranged requests
         from curate.sources.remote import remote_reader

@@ -43,6 +43,7 @@ import numpy as np
 from .. import atomic
 from ..recipe import section_defaults
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
+from ..storage import is_remote, join, local_copy
 
 ENCODE_DEFAULTS: dict[str, Any] = section_defaults("encode")  # recipe.schema.json $defs.encode
 MODEL_ENCODER_DEFAULTS: dict[str, Any] = {k: section_defaults("model")[k] for k in (
@@ -102,7 +103,6 @@ class EncodeStage(Stage):
     def __init__(self, out_dir, recipe: dict, ingest_dir):
         super().__init__(out_dir)
         self.recipe = recipe
-        from ..storage import is_remote
 
         # an ingest folder in a bucket: its catalog and manifest through a local copy, taken when first
         # needed (the stage is built before `curate ingest` writes them)
@@ -132,7 +132,6 @@ class EncodeStage(Stage):
     @property
     def ingest_dir(self) -> Path:
         if self._ingest_dir is None:
-            from ..storage import local_copy
 
             self._ingest_dir = local_copy(self.ingest_uri, include=("episodes.parquet", "_manifest.json"))
         return self._ingest_dir
@@ -284,7 +283,6 @@ class EncodeWorker(Worker):
         seen = set()
         frames_dir = st.ingest_dir / "frames" if not st.ingest_uri else None
         if frames_dir is None:  # a bucket: this unit's shard, downloaded once per node
-            from ..storage import local_copy
 
             frames_dir = local_copy(f"{st.ingest_uri}/frames", include=[unit.payload["shard"]])
         try:
@@ -362,6 +360,5 @@ def random_vae_line(recipe: dict) -> str:
 
 
 def encode_out_dir(recipe: dict) -> Path | str:
-    from ..storage import join
 
     return join(recipe["output"], "encode")

@@ -23,6 +23,7 @@ from ..sources import source_requires
 from ..sources.finite import non_finite_by_episode, non_finite_frames, non_finite_message
 from ..splits import holdout_mask
 from ..stage import ErrorRow, Plan, Stage, Unit, UnitResult, Worker
+from ..storage import is_remote, join, readable
 
 CATALOG_COLUMNS: dict[str, str] = {
     "episode_key": "string", "dataset": "string", "format": "string", "embodiment": "string",
@@ -294,7 +295,6 @@ def unreadable_sources(recipe: dict) -> dict[str, str]:
     """Source name -> why its ``path`` cannot be read at all (checked before Ray starts)."""
     import os
 
-    from ..storage import is_remote, readable
 
     bad = {}
     for s in recipe.get("sources") or []:
@@ -331,6 +331,5 @@ def source_roots(recipe: dict) -> list[tuple[str, str]]:
 
 
 def ingest_out_dir(recipe: dict) -> Path | str:
-    from ..storage import join
 
     return join(recipe["output"], "ingest")

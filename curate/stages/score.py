@@ -48,6 +48,7 @@ from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker,
 from .score_encoders import _load_text, _load_vae, check_text_spec, check_vae_spec  # noqa: F401
 from .score_tables import (COLUMNS, TABLES, _schema, episode_tables, lerobot_from_index,  # noqa: F401
                            segment_to_source, to_source_frames)
+from ..storage import is_remote, join, local_copy
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +65,6 @@ def score_config(recipe: dict) -> dict:
 
 
 def quality_out_dir(recipe: dict) -> Path | str:
-    from ..storage import join
 
     return join(recipe["output"], "quality")
 
@@ -83,7 +83,6 @@ class ScoreStage(Stage):
         super().__init__(out_dir)
         self.recipe = recipe
         self.cfg = score_config(recipe)
-        from ..storage import is_remote, join, local_copy
 
         ing = ingest_dir or self.cfg["ingest"] or join(recipe["output"], "ingest")
         # an ingest folder or checkpoint in a bucket: read through local read-only copies (curate.storage)
@@ -181,7 +180,6 @@ class ScoreStage(Stage):
             fmt = rows[0].get("format") or ""
             if fmt.startswith("lerobot") and ds in sources:
                 try:
-                    from ..storage import local_copy
 
                     from_index = lerobot_from_index(local_copy(sources[ds]["path"], include=("meta/",)), fmt)
                 except Exception as exc:  # no global index then (null); the values are still fine
@@ -246,7 +244,6 @@ class ScoreWorker(Worker):
         if self.device.type == "cpu":  # the CPUs Ray gave this actor (more when it runs alone)
             torch.set_num_threads(max(1, int(stage.actor_cpus or stage.cpus_per_worker)))
         if getattr(stage, "checkpoint_uri", None):  # this node's cached copy ($CURATE_CACHE of this node)
-            from ..storage import local_copy
 
             was, stage.checkpoint = stage.checkpoint, local_copy(stage.checkpoint_uri, siblings=("encoders",))
             for attr in ("vae_spec", "text_spec"):  # bundled encoders: beside this node's copy
@@ -280,7 +277,6 @@ class ScoreWorker(Worker):
 
         frames_dir = self.stage.ingest_dir / "frames"
         if getattr(self.stage, "ingest_uri", None):  # a bucket: this unit's shards, downloaded once per node
-            from ..storage import local_copy
 
             frames_dir = local_copy(f"{self.stage.ingest_uri}/frames",
                                     include=sorted({e["frames_shard"] for e in eps}))

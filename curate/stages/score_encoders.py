@@ -14,6 +14,7 @@ from ..models.text import TEXT_PRESETS, TextEncoder
 from ..models.wan_vae import VAEConfig, WanVAE
 from ..stage import StageError
 from ..textstore import load_text_encoder, load_vae, read_table
+from ..storage import local_copy, weights_file
 
 
 def _vae_spec_dict(spec) -> dict:
@@ -55,13 +56,11 @@ def check_vae_spec(spec, bundled: Path | None = None) -> None:
             cfg = VAEConfig(**info["vae_config"])
             d = Path(spec["dir"])
             if info.get("weights") == "external":
-                from ..storage import weights_file
 
                 path = weights_file(info)
             else:
                 path = d / info["weights"]
         elif spec.get("path"):
-            from ..storage import local_copy
 
             cfg, path = get_vae_config(spec.get("preset", "wan2.2-vae")), local_copy(spec["path"])
         else:

@@ -61,6 +61,7 @@ from .train_io import (_copy_encoders, _optimizer_state, _optimizer_tensors, _tr
                        log_step, read_log, save_checkpoint, write_csv_and_plot)
 from .train_launch import _fit_ray, _ray_loop  # noqa: F401
 from .train_validation import _annotations, _ingest_dir, run_validation, validate, validation_episodes  # noqa: F401
+from ..storage import local_copy
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +137,6 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     table = read_table(out / "encoders" / "text")
     text_dim = next(iter(table.values())).shape[-1]
     cfg = build_model_config(recipe, text_dim, device.type)
-    from ..storage import local_copy
 
     wan_dir = local_copy(m_cfg["wan_dir"]) if m_cfg["wan_dir"] else None  # s3://…: a cached read-only copy
     if cfg.video_init == "wan":
