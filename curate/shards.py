@@ -29,8 +29,9 @@ from .framestore import ShardWriter, iter_samples
 LATENTS = "latents.safetensors"
 
 
-def sample_key(episode_key: str, anchor: int, pattern: str) -> str:
-    return f"{episode_key}_{int(anchor):06d}_{pattern[0]}"
+def sample_key(episode_key: str, anchor: int, pattern: str, copy: int = 0) -> str:
+    """One window's shard key; augmented copies (``encode.copies``) add their index."""
+    return f"{episode_key}_{int(anchor):06d}_{pattern[0]}" + (f"{int(copy)}" if copy else "")
 
 
 def encode_sample(cur: torch.Tensor, fut: torch.Tensor, meta: dict, dtype=torch.bfloat16) -> dict[str, bytes]:

@@ -16,7 +16,9 @@ Units: one per frame-store shard of the selected episodes (catalog ``status == '
 the VAE once per Ray actor (``encode.gpus_per_worker`` GPUs each where there are GPUs).
 
 Windows: anchors :func:`curate.value.windows.train_anchors` (``encode.window_stride``), a
-rewinding pattern per window drawn from a generator seeded by (seed, episode_key, anchor),
+rewinding pattern per window drawn from a generator seeded by (seed, episode_key, anchor);
+``encode.copies`` > 1 adds augmented passes over each episode (copy c: its own pattern draws and
+one random translation of up to ``encode.shift`` px, :func:`curate.value.augment.shift_frames`),
 values t/(T-1) (successful demonstrations) or the source's progress labels
 (``sources[i].progress_labels``: a parquet ``episode_index, frame_index, progress`` relative to
 the source root, mapped through the frame store's ``source_index``). Episodes with
@@ -59,9 +61,22 @@ def encoder_config(recipe: dict) -> dict:
     return {k: m.get(k, v) for k, v in MODEL_ENCODER_DEFAULTS.items()}
 
 
-def window_pattern_rng(seed: int, episode_key: str, anchor: int) -> np.random.Generator:
-    h = int(hashlib.sha256(episode_key.encode()).hexdigest()[:15], 16)
-    return np.random.default_rng([int(seed), h, int(anchor)])
+def _key_seed(episode_key: str) -> int:
+    return int(hashlib.sha256(episode_key.encode()).hexdigest()[:15], 16)
+
+
+def window_pattern_rng(seed: int, episode_key: str, anchor: int, copy: int = 0) -> np.random.Generator:
+    """The rewinding draw of one window (of augmented copy ``copy`` > 0, see ``encode.copies``)."""
+    return np.random.default_rng([int(seed), _key_seed(episode_key), int(anchor)] + ([int(copy)] if copy else []))
+
+
+def copy_shift(seed: int, episode_key: str, copy: int, max_shift: int) -> tuple[int, int]:
+    """(dx, dy) of augmented copy ``copy`` of an episode; copy 0 (as recorded) is never shifted."""
+    if copy == 0 or max_shift == 0:
+        return 0, 0
+    rng = np.random.default_rng([int(seed), _key_seed(episode_key + "/shift"), int(copy)])
+    dx, dy = rng.integers(-int(max_shift), int(max_shift) + 1, 2)
+    return int(dx), int(dy)
 
 
 def episode_progress(T: int, success, labels: np.ndarray | None, source_index) -> tuple[np.ndarray | None, str]:
@@ -270,7 +285,7 @@ class EncodeWorker(Worker):
 
         from ..framestore import decode_frames, iter_samples, sample_meta
         from ..shards import BoundedShardWriter, encode_sample, sample_key
-        from ..value.augment import choose_pattern
+        from ..value.augment import choose_pattern, shift_frames
         from ..value.encoding import encode_windows, window_clips
         from ..value.windows import H, train_anchors
 
@@ -311,18 +326,21 @@ class EncodeWorker(Worker):
                         result.items_ok += 1
                         continue
                     anchors = train_anchors(T, int(enc["window_stride"]), H)
-                    pats = [choose_pattern(window_pattern_rng(st.seed, key, a), float(enc["rewind_ratio"]),
-                                           float(enc["plateau_ratio"])) for a in anchors]
-                    clips, values = window_clips(T, progress, anchors, pats, H)
-                    cur, fut = encode_windows(self.vae, frames, anchors, pats, enc["vae_mode"],
-                                              batch_size=int(enc["batch_size"]), device=self.device)
-                    for i, (a, p) in enumerate(zip(anchors, pats)):
-                        m = {"episode_key": key, "dataset": ep["dataset"], "anchor": int(a), "T": T,
-                             "values": [float(x) for x in values[i]], "pattern": p,
-                             "clip": [int(x) for x in clips[i]], "task_key": ep["task_key"],
-                             "label_source": origin}
-                        writer.add(sample_key(key, a, p), encode_sample(cur[i], fut[i], m, dtype))
-                    row["windows"] = len(anchors)
+                    for c in range(int(enc["copies"])):  # copy 0: as recorded; then augmented passes
+                        shift = copy_shift(st.seed, key, c, int(enc["shift"]))
+                        pats = [choose_pattern(window_pattern_rng(st.seed, key, a, c), float(enc["rewind_ratio"]),
+                                               float(enc["plateau_ratio"])) for a in anchors]
+                        clips, values = window_clips(T, progress, anchors, pats, H)
+                        cur, fut = encode_windows(self.vae, shift_frames(frames, *shift), anchors, pats,
+                                                  enc["vae_mode"], batch_size=int(enc["batch_size"]),
+                                                  device=self.device)
+                        for i, (a, p) in enumerate(zip(anchors, pats)):
+                            m = {"episode_key": key, "dataset": ep["dataset"], "anchor": int(a), "T": T,
+                                 "values": [float(x) for x in values[i]], "pattern": p,
+                                 "clip": [int(x) for x in clips[i]], "task_key": ep["task_key"],
+                                 "label_source": origin, **({"copy": c, "shift": list(shift)} if c else {})}
+                            writer.add(sample_key(key, a, p, c), encode_sample(cur[i], fut[i], m, dtype))
+                    row["windows"] = len(anchors) * int(enc["copies"])
                     result.records.append(row)
                     result.items_ok += 1
                 except Exception as exc:

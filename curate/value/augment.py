@@ -12,6 +12,11 @@ A training window is one of three temporal patterns, chosen before VAE encoding:
 ``rewind_ratio`` is the probability that a window is rewound at all, and
 ``plateau_ratio`` the probability that a rewound window is a plateau rather than a
 descent (paper: 0.5 and 0.1 ⇒ 50 % rising, 45 % descending, 5 % plateau).
+
+:func:`shift_frames` is the one image augmentation (not in the paper): an augmented copy of an
+episode is translated by a few pixels before encoding, so that a value model trained on a few
+dozen pre-encoded episodes does not key on exact pixel positions (the cnn-baseline draws the
+same translation per window).
 """
 from __future__ import annotations
 
@@ -42,3 +47,14 @@ def rewound_clip(t: int, T: int, progress: np.ndarray, pattern: str, h: int = H)
     if pattern == "descending":
         return idx[::-1].copy(), v[::-1][: h + 1].copy()
     raise ValueError(f"unknown rewind pattern {pattern!r}")
+
+
+def shift_frames(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """frames [T, H, W, C] translated by (dx, dy) px (right/down positive), edges replicated."""
+    T, Hh, W = frames.shape[:3]
+    m = max(abs(int(dx)), abs(int(dy)))
+    if m == 0:
+        return frames
+    p = np.pad(frames, ((0, 0), (m, m), (m, m), (0, 0)), mode="edge")
+    y0, x0 = m - int(dy), m - int(dx)
+    return np.ascontiguousarray(p[:, y0:y0 + Hh, x0:x0 + W])

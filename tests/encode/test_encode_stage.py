@@ -172,3 +172,48 @@ def test_samples_match_shard_schema(encoded):
     enc = jsonschema.Draft202012Validator(schema("encode.schema.json"))
     enc.validate(json.loads((root / "encode" / "vae" / "config.json").read_text()))
     enc.validate(json.loads((root / "encode" / "text" / "encoder" / "config.json").read_text()))
+
+
+def test_augmented_copies(encoded, tmp_path):
+    """encode.copies 2: every anchor once as recorded (the same windows as copies 1) and once
+    from the episode translated by its copy's shift, with its own rewinding draw."""
+    from curate.framestore import decode_frames, iter_samples
+    from curate.stages.encode import copy_shift
+    from curate.textstore import load_vae
+    from curate.value.augment import choose_pattern, shift_frames
+    from curate.value.encoding import encode_windows
+
+    root, _, _ = encoded
+    import shutil
+
+    shutil.copytree(root / "ingest", tmp_path / "ingest")
+    r, rep = encode_tiny(tmp_path, copies=2, shift=3)
+    assert rep.exit_code == 0, rep.line()
+    base = {s["key"]: s for s in _all(root)}
+    aug = {s["key"]: s for s in _all(tmp_path)}
+    plain = {k: s for k, s in aug.items() if "copy" not in s["meta"]}
+    copies = {k: s for k, s in aug.items() if "copy" in s["meta"]}
+    assert plain.keys() == base.keys() and len(copies) == len(base)
+    for k, s in plain.items():
+        assert torch.equal(s["cur"], base[k]["cur"]) and s["meta"] == base[k]["meta"]
+    vae, _ = load_vae(tmp_path / "encode" / "vae")
+    frames = {}
+    for p in sorted((tmp_path / "ingest" / "frames").glob("*.tar")):
+        for smp in iter_samples(p):
+            frames[smp["__key__"]] = decode_frames(smp["frames.safetensors"])
+    shifted = 0
+    for k, s in copies.items():
+        m = s["meta"]
+        assert m["copy"] == 1 and k.endswith(m["pattern"][0] + "1")
+        assert tuple(m["shift"]) == copy_shift(0, m["episode_key"], 1, 3) and max(map(abs, m["shift"])) <= 3
+        assert m["pattern"] == choose_pattern(window_pattern_rng(0, m["episode_key"], m["anchor"], 1), 0.5, 0.1)
+        cur, _ = encode_windows(vae, shift_frames(frames[m["episode_key"]], *m["shift"]), [m["anchor"]],
+                                [m["pattern"]], "window")
+        assert torch.allclose(s["cur"].float(), cur[0], atol=2e-2)  # bf16 storage, another batch shape
+        if m["shift"] != [0, 0]:
+            cur0, _ = encode_windows(vae, frames[m["episode_key"]], [m["anchor"]], [m["pattern"]], "window")
+            assert not torch.allclose(cur0[0], cur[0], atol=5e-2)
+            shifted += 1
+    assert shifted > 0
+    enc = pq.read_table(tmp_path / "encode" / "encoded.parquet").to_pylist()
+    assert sum(e["windows"] for e in enc) == len(aug)

@@ -76,3 +76,15 @@ def test_pattern_ratios():
     assert frac["descending"] == pytest.approx(0.45, abs=0.02)
     assert frac["plateau"] == pytest.approx(0.05, abs=0.01)
     assert all(choose_pattern(rng, 0.0, 0.1) == "rising" for _ in range(100))
+
+
+def test_shift_frames_translates_with_edge_replication():
+    from curate.value.augment import shift_frames
+
+    f = np.arange(2 * 5 * 6 * 1, dtype=np.uint8).reshape(2, 5, 6, 1)
+    assert shift_frames(f, 0, 0) is f
+    s = shift_frames(f, 2, -1)  # 2 px right, 1 px up
+    assert s.shape == f.shape
+    assert np.array_equal(s[:, :4, 2:], f[:, 1:, :4])   # content moved
+    assert np.array_equal(s[:, :4, 0], f[:, 1:, 0]) and np.array_equal(s[:, :4, 1], f[:, 1:, 0])  # left edge copied
+    assert np.array_equal(s[:, 4], s[:, 3])              # bottom edge copied
