@@ -186,41 +186,41 @@ def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False)
     chash = R.config_hash({"vae": blob, "vae_config": cfg.to_dict(), "seed": seed, "ingest": ing_hash})
     if not overwrite and is_done(run_dir, dest, chash, c["steps"]):
         return {"skipped": True, "out": str(dest), **json.loads((run_dir / "_manifest.json").read_text())["summary"]}
-    R.prepare(run_dir, chash, overwrite, "pretrain-vae")
-    frames, keys = load_frame_pool(ingest_dirs, c["pools"], c["max_episodes"])
-    torch.manual_seed(seed)
-    model = WanVAE(cfg)
-    noise, l2, mw = float(c["latent_noise"]), float(c["latent_l2"]), float(c["motion_weight"])
+    with R.claim_run(run_dir, chash, overwrite, "pretrain-vae", [("ingest folder", d) for d in ingest_dirs]):
+        frames, keys = load_frame_pool(ingest_dirs, c["pools"], c["max_episodes"])
+        torch.manual_seed(seed)
+        model = WanVAE(cfg)
+        noise, l2, mw = float(c["latent_noise"]), float(c["latent_l2"]), float(c["motion_weight"])
 
-    def loss_fn(step, gen):
-        x = vae_clips(frames, np.random.default_rng([seed, 7, step]), int(c["batch_size"]), n, crop, align)
-        z = model.encode(x)
-        rec = model.decode(z + noise * torch.randn(z.shape, generator=gen))
-        err = (rec - x).abs() + (rec - x).pow(2)
-        rec_loss = (err * motion_weights(x, mw)).mean() if mw else err.mean()
-        return {"loss": rec_loss + l2 * z.pow(2).mean(), "reconstruction": rec_loss}
+        def loss_fn(step, gen):
+            x = vae_clips(frames, np.random.default_rng([seed, 7, step]), int(c["batch_size"]), n, crop, align)
+            z = model.encode(x)
+            rec = model.decode(z + noise * torch.randn(z.shape, generator=gen))
+            err = (rec - x).abs() + (rec - x).pow(2)
+            rec_loss = (err * motion_weights(x, mw)).mean() if mw else err.mean()
+            return {"loss": rec_loss + l2 * z.pow(2).mean(), "reconstruction": rec_loss}
 
-    man = {"inputs": {"ingest": [str(d) for d in ingest_dirs], "episodes": len(frames),
-                      "frames": int(sum(len(f) for f in frames))}, "config": {"vae": c, "vae_config": cfg.to_dict()}}
-    summary = R.run_loop(run_dir, chash=chash, model=model, params=list(model.parameters()), loss_fn=loss_fn, cfg=c,
-                         seed=seed, what="pretrain-vae", manifest=man, quiet=quiet)
-    rows = R.read_log(run_dir / "log.jsonl")
-    tail = [r["reconstruction"] for r in rows[-50:]]
-    with atomic.atomic_path(dest) as tmp:
-        tmp.mkdir(parents=True)
-        save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"),
-                  metadata={"format": "pt", "curate": "pretrain-vae"})
-        prov = {"trained_by": "curate pretrain vae", "steps": summary["steps"], "seed": seed,
-                "episodes": len(frames), "frames": man["inputs"]["frames"], "ingest": [str(d.resolve()) for d in ingest_dirs],
-                "config": c, "final_reconstruction": float(np.mean(tail)) if tail else None,
-                "config_hash": chash, "torch": torch.__version__, "run": str(run_dir.resolve())}
-        atomic.write_json(tmp / "config.json", {
-            "preset": c["preset"], "vae_config": cfg.to_dict(), "spatial_compression": align,
-            "weights": "model.safetensors", "weights_sha256": file_sha256(tmp / "model.safetensors"),
-            "provenance": prov})
-    summary.update(out=str(dest), final_reconstruction=prov["final_reconstruction"])
-    R.finish(run_dir, summary)
-    return summary
+        man = {"inputs": {"ingest": [str(d) for d in ingest_dirs], "episodes": len(frames),
+                          "frames": int(sum(len(f) for f in frames))}, "config": {"vae": c, "vae_config": cfg.to_dict()}}
+        summary = R.run_loop(run_dir, chash=chash, model=model, params=list(model.parameters()), loss_fn=loss_fn, cfg=c,
+                             seed=seed, what="pretrain-vae", manifest=man, quiet=quiet)
+        rows = R.read_log(run_dir / "log.jsonl")
+        tail = [r["reconstruction"] for r in rows[-50:]]
+        with atomic.atomic_path(dest) as tmp:
+            tmp.mkdir(parents=True)
+            save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"),
+                      metadata={"format": "pt", "curate": "pretrain-vae"})
+            prov = {"trained_by": "curate pretrain vae", "steps": summary["steps"], "seed": seed,
+                    "episodes": len(frames), "frames": man["inputs"]["frames"], "ingest": [str(d.resolve()) for d in ingest_dirs],
+                    "config": c, "final_reconstruction": float(np.mean(tail)) if tail else None,
+                    "config_hash": chash, "torch": torch.__version__, "run": str(run_dir.resolve())}
+            atomic.write_json(tmp / "config.json", {
+                "preset": c["preset"], "vae_config": cfg.to_dict(), "spatial_compression": align,
+                "weights": "model.safetensors", "weights_sha256": file_sha256(tmp / "model.safetensors"),
+                "provenance": prov})
+        summary.update(out=str(dest), final_reconstruction=prov["final_reconstruction"])
+        R.finish(run_dir, summary)
+        return summary
 
 
 # ----------------------------------------------------------------------------- video
@@ -275,47 +275,47 @@ def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = Fals
                            "encode": enc_hash, "vae": vae_sha})
     if not overwrite and is_done(run_dir, dest, chash, c["steps"]):
         return {"skipped": True, "out": str(dest), **json.loads((run_dir / "_manifest.json").read_text())["summary"]}
-    R.prepare(run_dir, chash, overwrite, "pretrain-video")
-    torch.manual_seed(seed)
-    model = WVM(cfg)
-    if c["init_dir"]:  # continue from another Wan-format DiT (e.g. an earlier pretraining)
-        load_wan_video(model, c["init_dir"])
-    video = model.video
-    stream = ShardStream(shard_paths(enc_dir), seed, int(c["shuffle_buffer"]),
-                         epoch_size=sum(int(s["samples"]) for s in read_index(enc_dir)) or None)
-    pos = {"epoch": 0, "pos": 0}
-    it = [stream.iterate(0, 0)]
+    with R.claim_run(run_dir, chash, overwrite, "pretrain-video", [("encode folder", enc_dir)]):
+        torch.manual_seed(seed)
+        model = WVM(cfg)
+        if c["init_dir"]:  # continue from another Wan-format DiT (e.g. an earlier pretraining)
+            load_wan_video(model, c["init_dir"])
+        video = model.video
+        stream = ShardStream(shard_paths(enc_dir), seed, int(c["shuffle_buffer"]),
+                             epoch_size=sum(int(s["samples"]) for s in read_index(enc_dir)) or None)
+        pos = {"epoch": 0, "pos": 0}
+        it = [stream.iterate(0, 0)]
 
-    def restore(d):
-        pos.update(epoch=int(d.get("epoch", 0)), pos=int(d.get("pos", 0)))
-        it[0] = stream.iterate(pos["epoch"], pos["pos"])
+        def restore(d):
+            pos.update(epoch=int(d.get("epoch", 0)), pos=int(d.get("pos", 0)))
+            it[0] = stream.iterate(pos["epoch"], pos["pos"])
 
-    def loss_fn(step, gen):
-        samples = []
-        for _ in range(int(c["batch_size"])):
-            s, pos["epoch"], pos["pos"] = next(it[0])
-            samples.append(s)
-        return model.video_training_loss(collate(samples, table, cfg.video.text_len, cfg.h), generator=gen)
+        def loss_fn(step, gen):
+            samples = []
+            for _ in range(int(c["batch_size"])):
+                s, pos["epoch"], pos["pos"] = next(it[0])
+                samples.append(s)
+            return model.video_training_loss(collate(samples, table, cfg.video.text_len, cfg.h), generator=gen)
 
-    man = {"inputs": {"encode": str(enc_dir), "windows": stream.epoch_size},
-           "config": {"video": c, "dit": cfg.video.to_dict()}}
-    summary = R.run_loop(run_dir, chash=chash, model=video, params=list(video.parameters()), loss_fn=loss_fn,
-                         cfg=c, seed=seed, what="pretrain-video", manifest=man, data_state=lambda: dict(pos),
-                         restore_data=restore, quiet=quiet)
-    rows = R.read_log(run_dir / "log.jsonl")
-    tail = [x["video_loss"] for x in rows[-50:]]
-    with atomic.atomic_path(dest) as tmp:
-        save_sharded(video.state_dict(), tmp, max_shard_bytes=int(2 ** 30))
-        atomic.write_json(tmp / "config.json", {**wan_config_json(cfg.video), "curate": {
-            "trained_by": "curate pretrain video", "objective": "L_video (future latent | current latent, text)",
-            "steps": summary["steps"], "seed": seed, "windows": stream.epoch_size, "encode": str(enc_dir.resolve()),
-            "vae": vae_sha,  # checked by curate train (check_wan_dir_encoders)
-            "text_encoder": json.loads((enc_dir / "text" / "encoder" / "config.json").read_text()).get("weights_sha256"),
-            "final_video_loss": float(np.mean(tail)) if tail else None, "config": c, "config_hash": chash,
-            "run": str(run_dir.resolve())}})
-    summary.update(out=str(dest), final_video_loss=float(np.mean(tail)) if tail else None)
-    R.finish(run_dir, summary)
-    return summary
+        man = {"inputs": {"encode": str(enc_dir), "windows": stream.epoch_size},
+               "config": {"video": c, "dit": cfg.video.to_dict()}}
+        summary = R.run_loop(run_dir, chash=chash, model=video, params=list(video.parameters()), loss_fn=loss_fn,
+                             cfg=c, seed=seed, what="pretrain-video", manifest=man, data_state=lambda: dict(pos),
+                             restore_data=restore, quiet=quiet)
+        rows = R.read_log(run_dir / "log.jsonl")
+        tail = [x["video_loss"] for x in rows[-50:]]
+        with atomic.atomic_path(dest) as tmp:
+            save_sharded(video.state_dict(), tmp, max_shard_bytes=int(2 ** 30))
+            atomic.write_json(tmp / "config.json", {**wan_config_json(cfg.video), "curate": {
+                "trained_by": "curate pretrain video", "objective": "L_video (future latent | current latent, text)",
+                "steps": summary["steps"], "seed": seed, "windows": stream.epoch_size, "encode": str(enc_dir.resolve()),
+                "vae": vae_sha,  # checked by curate train (check_wan_dir_encoders)
+                "text_encoder": json.loads((enc_dir / "text" / "encoder" / "config.json").read_text()).get("weights_sha256"),
+                "final_video_loss": float(np.mean(tail)) if tail else None, "config": c, "config_hash": chash,
+                "run": str(run_dir.resolve())}})
+        summary.update(out=str(dest), final_video_loss=float(np.mean(tail)) if tail else None)
+        R.finish(run_dir, summary)
+        return summary
 
 
 def check_wan_dir_encoders(wan_dir, meta: dict) -> None:

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .. import atomic
+from .. import atomic, outputs
 from ..manifest import config_digest
 from ..stage import StageError
 from .train import _maybe_self_kill
@@ -37,22 +37,11 @@ def step_seed(seed: int, step: int, salt: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{salt}:{seed}:{step}".encode()).digest()[:7], "big")
 
 
-def prepare(out: Path, chash: str, overwrite: bool, what: str) -> dict | None:
-    """Create/clear the run folder; returns its manifest when it exists (same configuration)."""
-    out.mkdir(parents=True, exist_ok=True)
-    if overwrite:
-        for p in RUN_FILES:
-            q = out / p
-            shutil.rmtree(q) if q.is_dir() else (q.unlink() if q.exists() else None)
-        return None
-    man = out / "_manifest.json"
-    if not man.exists():
-        return None
-    old = json.loads(man.read_text())
-    if old.get("config_hash") != chash:
-        raise StageError(f"{out} holds {what} output of another configuration (config hash "
-                         f"{old.get('config_hash')} != {chash}); pass --overwrite or choose another output")
-    return old
+def claim_run(out: Path, chash: str, overwrite: bool, what: str, guarded=()):
+    """Check, lock and claim a run folder like every stage's output (:func:`curate.outputs.open_output`:
+    never a source or an input, only a folder ``what`` wrote, another configuration refused without
+    --overwrite, which deletes only the run's own files). A context manager: hold it for the run."""
+    return outputs.open_output(out, what, guarded=guarded, overwrite=overwrite, config_hash=chash, owned=RUN_FILES)
 
 
 def save_checkpoint(out: Path, step: int, model_sd: dict, opt_sd: dict, state: dict, keep: int) -> Path:
@@ -150,5 +139,6 @@ def run_loop(out: Path, *, chash: str, model, params: list, loss_fn: Callable[[i
 
 def finish(out: Path, summary: dict) -> None:
     man = json.loads((out / "_manifest.json").read_text())
-    man.update(status="done", finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), summary=summary)
+    man.update(status="done", finished_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), summary=summary,
+               files=sorted(set(outputs.owned_files(out, RUN_FILES)) | {"_manifest.json"}))
     atomic.write_json(out / "_manifest.json", man)

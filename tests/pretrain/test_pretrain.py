@@ -95,6 +95,40 @@ def test_vae_resumes_exactly_after_sigkill_and_is_what_vae_path_loads(tmp_path):
     assert run_pretrain_vae(killed, quiet=True)["skipped"]
 
 
+def test_pretrain_run_folder_is_claimed_like_a_stage_output(tmp_path):
+    """Another configuration is refused without --overwrite; --overwrite deletes only the run's
+    files; a folder with files curate did not write is never used; a run into an input is refused."""
+    from curate.errors import OutputRefused
+    from curate.stages.pretrain import run_pretrain_vae
+
+    root = _ingest(tmp_path / "d")
+    r = copy.deepcopy(tiny_recipe(root))
+    r["output"] = str(tmp_path / "o")
+    r["pretrain"] = {"vae": {**VAE, "steps": 2, "ingest_dir": str(root / "ingest")}}
+    run_pretrain_vae(r, quiet=True)
+    run = tmp_path / "o" / "pretrain" / "_runs" / "vae"
+    assert json.loads((run / "_manifest.json").read_text())["files"] == sorted(
+        ["_manifest.json", "latest.json", "log.csv", "log.jsonl", "loss.png"]
+        + [str(p.relative_to(run)) for p in (run / "checkpoints").rglob("*") if p.is_file()])
+    other = copy.deepcopy(r)
+    other["pretrain"]["vae"]["lr"] = 1e-4
+    with pytest.raises(OutputRefused, match="another configuration"):
+        run_pretrain_vae(other, quiet=True)
+    (run / "checkpoints" / "mine.txt").write_text("not curate's")
+    s = run_pretrain_vae(other, overwrite=True, quiet=True)
+    assert s["steps"] == 2 and (run / "checkpoints" / "mine.txt").read_text() == "not curate's"
+    foreign = copy.deepcopy(r)
+    foreign["output"] = str(tmp_path / "f")
+    (tmp_path / "f" / "pretrain" / "_runs" / "vae").mkdir(parents=True)
+    (tmp_path / "f" / "pretrain" / "_runs" / "vae" / "notes.md").write_text("x")
+    with pytest.raises(OutputRefused, match="curate did not write"):
+        run_pretrain_vae(foreign, overwrite=True, quiet=True)
+    into_input = copy.deepcopy(r)
+    into_input["output"] = str(root / "ingest" / "x")
+    with pytest.raises(OutputRefused):
+        run_pretrain_vae(into_input, quiet=True)
+
+
 def _video_recipe(root: Path, out: Path) -> dict:
     r = copy.deepcopy(tiny_recipe(root))
     r["output"] = str(out)
