@@ -9,7 +9,7 @@ import click
 
 from .cli import (Globals, PathOrURI, _run, command, finish, load_recipe, main, recipe_argument, run_options,
                   schema_option, set_option, start_ray, typed_overrides)
-from .recipe import RecipeError
+from .recipe import RecipeError, setting
 from .stage import check_output
 
 
@@ -39,7 +39,7 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
     if recipe is None:
         raise RecipeError("train needs a recipe file")
     r = load_recipe(recipe, list(overrides) + extra, out=out)
-    if int(r["train"].get("workers", 1)) > 1:
+    if int(setting(r, "train.workers")) > 1:
         start_ray(g)
     summary = run_train(r, overwrite=g.overwrite, quiet=g.verbosity < 0)
     click.echo(f"train: {summary.get('steps')} steps, final loss {summary.get('final_loss')}, "

@@ -53,6 +53,19 @@ def schema_default(key: str):
     return d
 
 
+def setting(recipe: dict, key: str):
+    """A recipe's ``key`` (top level, or ``section.key``): its value, or the schema default when
+    the recipe leaves it unset — so code never restates a default."""
+    node: Any = recipe
+    for k in key.split("."):
+        node = node.get(k) if isinstance(node, dict) else None
+        if node is None:
+            if "." in key:
+                return schema_default(key)
+            return _defaults_of(schema("recipe.schema.json"))[key]
+    return node
+
+
 def _where(path) -> str:
     out = ""
     for p in path:

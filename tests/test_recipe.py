@@ -78,3 +78,12 @@ def test_holdout_rules():
     assert holdout_mask(["a", "b", "c"], ["x", "x", "y"], [3.0, 2.0, 9.0], "shortest_per_instruction") == [False, True, True]
     assert holdout_mask(["a", "b"], ["x", "y"], [1, 2], "all") == [True, True]
     assert holdout_mask(["a", "b"], ["x", "y"], [1, 2], "none") == [False, False]
+
+
+def test_setting_reads_the_recipe_then_the_schema_default():
+    from curate.recipe import schema_default, setting
+
+    assert setting({}, "seed") == 0 and setting({"seed": 3}, "seed") == 3
+    assert setting({"encode": {"rewind_ratio": 0.2}}, "encode.rewind_ratio") == 0.2
+    assert setting({"encode": {"rewind_ratio": None}}, "encode.rewind_ratio") == schema_default("encode.rewind_ratio")
+    assert setting({}, "ingest.non_finite") == "drop" and setting({"train": {}}, "train.workers") == 1

@@ -156,7 +156,7 @@ def segment_scores(ann: list[dict], ann_has_ds: bool, seg_path: str | Path) -> d
         ds_of = {r["episode_index"]: r["dataset"] for r in ann}
         dets = [(c, ds_of.get(e, "?"), e, ty, s, en) for c, _, e, ty, s, en in dets]
     dets.sort(key=lambda x: -x[0])
-    used, ious = set(), []
+    used = set()
     per = {ty: {"tp": 0, "det": 0, "gt": sum(1 for k in gts if k[2] == ty), "ious": []} for ty in ("hesitation", "retry")}
     for c, ds, e, ty, s, en in dets:
         if ty in per:

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from .. import atomic
-from ..recipe import section_defaults
+from ..recipe import section_defaults, setting
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
 from ..storage import is_remote, join, local_copy
 
@@ -125,7 +125,7 @@ class EncodeStage(Stage):
         self._ingest_dir = None if self.ingest_uri else Path(ingest_dir)
         self.enc = encode_config(recipe)
         self.models = encoder_config(recipe)
-        self.seed = int(recipe.get("seed", 0))
+        self.seed = int(setting(recipe, "seed"))
         self.gpus_per_worker = float(self.enc["gpus_per_worker"])
         self.cpus_per_worker = float(self.enc["cpus_per_worker"])
         self.max_workers = self.enc["max_workers"]

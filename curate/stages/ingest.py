@@ -18,6 +18,7 @@ from typing import Any
 
 from .. import atomic
 from ..framestore import JpegAccumulator, ShardWriter
+from ..recipe import setting
 from ..requires import need
 from ..sources import source_requires
 from ..sources.finite import non_finite_by_episode, non_finite_frames, non_finite_message
@@ -285,7 +286,7 @@ class IngestWorker(Worker):
         where = str(Path(reader.root) / ep.data_path) if getattr(reader, "root", None) and ep.data_path \
             else str(src["path"])
         msg = non_finite_message(where, ep, bad)
-        if (self.stage.recipe.get("ingest") or {}).get("non_finite", "drop") == "keep":
+        if setting(self.stage.recipe, "ingest.non_finite") == "keep":
             logging.getLogger(__name__).warning("kept (ingest.non_finite: keep): %s", msg)
             return bad
         raise NonFiniteFeature(msg + " (set ingest.non_finite: keep to keep such episodes, flagged)")

@@ -48,7 +48,7 @@ from ..models.wan_vae import WanVAE
 from ..models.wvm import WVM
 from ..shards import read_index, shard_paths
 from .. import atomic
-from ..recipe import section_defaults
+from ..recipe import section_defaults, setting
 from ..stage import StageError
 from ..synth.vae_pretrain import motion_weights
 from ..textstore import file_sha256, read_table
@@ -167,7 +167,7 @@ def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False)
     from safetensors.torch import save_file
 
     c = vae_config_of(recipe)
-    seed = int(recipe.get("seed", 0))
+    seed = int(setting(recipe, "seed"))
     cfg = build_vae_config(c)
     align = compression_of(cfg)
     crop, n = int(c["crop"] or 0), int(c["clip_frames"])
@@ -256,7 +256,7 @@ def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = Fals
     import torch
 
     c = video_config_of(recipe)
-    seed = int(recipe.get("seed", 0))
+    seed = int(setting(recipe, "seed"))
     enc_dir = pretrain_encode_dir(recipe)
     if not (enc_dir / "shards" / "index.json").exists():
         raise StageError(f"{enc_dir}: no pretraining windows; run `curate pretrain video` (it encodes first) "

@@ -42,7 +42,7 @@ from typing import Any
 
 from .. import __version__, atomic
 from ..errors import FrameStoreError
-from ..recipe import section_defaults
+from ..recipe import section_defaults, setting
 from ..textstore import file_sha256  # one file hash for checkpoints, catalogs, encoders
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker, split_evenly
 from .score_encoders import _load_text, _load_vae, check_text_spec, check_vae_spec  # noqa: F401
@@ -60,7 +60,7 @@ def score_config(recipe: dict) -> dict:
     s = {**DEFAULTS, **(recipe.get("score") or {})}
     s["segments"] = {**DEFAULTS["segments"], **((recipe.get("score") or {}).get("segments") or {})}
     if s["seed"] is None:
-        s["seed"] = int(recipe.get("seed", 0))
+        s["seed"] = int(setting(recipe, "seed"))
     return s
 
 

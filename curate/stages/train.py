@@ -53,6 +53,7 @@ import time
 from pathlib import Path
 
 from .. import atomic, manifest as manifests
+from ..recipe import setting
 from ..stage import StageError
 from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, _encode_dirs, build_model_config,  # noqa: F401
                            lr_at, model_config, seed_step, set_lr, train_config, train_config_hash, train_out_dir)
@@ -109,7 +110,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
     out = Path(out_dir) if out_dir else train_out_dir(recipe)
     enc_dirs = _encode_dirs(recipe)
-    seed = int(recipe.get("seed", 0))
+    seed = int(setting(recipe, "seed"))
     chash = train_config_hash(recipe)
     if t_cfg["threads"]:
         torch.set_num_threads(int(t_cfg["threads"]))

@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import atomic, manifest as manifests
 from ..manifest import config_digest
+from ..recipe import setting
 from ..stage import StageError
 
 
@@ -99,7 +100,7 @@ def _config_hash(recipe: dict) -> str:
 
     t = {k: v for k, v in train_config(recipe).items()
          if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "compile")}
-    blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
+    blob = {"train": t, "model": model_config(recipe), "seed": setting(recipe, "seed"),
             "encode": {k: (recipe.get("encode") or {}).get(k) for k in ("rewind_ratio", "plateau_ratio", "pools")},
             "text": {k: (recipe.get("model") or {}).get(k) for k in ("text", "text_path", "text_seed")}}
     return config_digest(blob)
@@ -166,7 +167,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
     from .train_validation import _ingest_dir
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
-    out, seed, chash = train_out_dir(recipe), int(recipe.get("seed", 0)), _config_hash(recipe)
+    out, seed, chash = train_out_dir(recipe), int(setting(recipe, "seed")), _config_hash(recipe)
     if t_cfg["threads"]:
         torch.set_num_threads(int(t_cfg["threads"]))
     t_load = time.monotonic()
@@ -215,8 +216,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
         "train", chash, {"train": t_cfg, "model": m_cfg, "cnn_value_config": cfg.to_dict()}, meta,
         files=claim.prior_files, resumed_from_step=step, load_s=round(time.monotonic() - t_load, 2)))
     B, L, total = int(t_cfg["batch_size"]), int(cfg.context), int(t_cfg["steps"])
-    enc = recipe.get("encode") or {}
-    rewind, plateau = float(enc.get("rewind_ratio", 0.5)), float(enc.get("plateau_ratio", 0.1))
+    rewind, plateau = float(setting(recipe, "encode.rewind_ratio")), float(setting(recipe, "encode.plateau_ratio"))
     gen = torch.Generator()
     flog = open(out / "log.jsonl", "a")
     t0, last_print, step0 = time.monotonic(), 0.0, step

@@ -9,7 +9,7 @@ import math
 from pathlib import Path
 
 from ..manifest import config_digest
-from ..recipe import section_defaults
+from ..recipe import section_defaults, setting
 from ..stage import StageError
 
 TRAIN_DEFAULTS = section_defaults("train")  # recipe.schema.json $defs.train: the defaults, written once
@@ -90,7 +90,7 @@ def train_config_hash(recipe: dict) -> str:
     for enc in _encode_dirs(recipe):
         man = enc / "_manifest.json"
         hashes.append(json.loads(man.read_text()).get("config_hash") if man.exists() else None)
-    blob = {"train": t, "model": model_config(recipe), "seed": recipe.get("seed", 0),
+    blob = {"train": t, "model": model_config(recipe), "seed": setting(recipe, "seed"),
             "encode_config_hash": hashes[0] if len(hashes) == 1 else hashes}
     return config_digest(blob)
 

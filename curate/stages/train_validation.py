@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..recipe import setting
 from .train_config import train_config
 
 log = logging.getLogger("curate.stages.train")
@@ -75,7 +76,7 @@ def run_validation(recipe: dict, model, out: Path, step: int, episodes: list[dic
         for e in eps:
             meta, frames = read_episode(frames_dir, e["frames_shard"], e["episode_key"])
             vals, _ = score_episode(model, vae, frames, table[e["task_key"]], stride=stride,
-                                    seed=int(recipe.get("seed", 0)), episode_key=e["episode_key"])
+                                    seed=int(setting(recipe, "seed")), episode_key=e["episode_key"])
             curves[e["episode_key"]] = vals.tolist()
             a = ann.get((e["dataset"], int(e["episode_index"])))
             if a is None or a["type"] not in M.METRIC_OF_TYPE:
