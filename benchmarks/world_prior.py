@@ -51,6 +51,7 @@ import argparse
 import copy
 import json
 import math
+import re
 import resource
 import shlex
 import subprocess
@@ -75,6 +76,8 @@ CNN_STEPS = 1500
 WVM_STEPS = 4000
 # the pretraining budget (separate from the value step), per pretraining seed
 VAE_STEPS, VIDEO_STEPS = 1500, 3000
+# value-window density of the WVM columns (--window-stride, --copies): {} = the demo recipe's encode
+ENCODE_OVERRIDES: dict = {}
 
 
 def pretrain_section() -> dict:
@@ -103,6 +106,7 @@ def column_sections(col: str, seed: int, out: Path) -> tuple[dict, dict, dict]:
                 {"steps": CNN_STEPS, "batch_size": 16, "lr": 1e-3, "warmup_steps": 100, "checkpoint_every": 500,
                  "threads": 2, "weight_decay": 1e-4, "ema_decay": 0.999},
                 {k: encode[k] for k in ("rewind_ratio", "plateau_ratio")})
+    encode = {**encode, **ENCODE_OVERRIDES}
     if col == "wvm-demo":
         return model, train, encode
     pre = out / "pretrain" / f"s{seed}" / "pretrain"
@@ -265,6 +269,11 @@ def paired(a: dict, b: dict) -> dict:
     return out
 
 
+def base_setting(setting: str) -> str:
+    """The setting without the WVM window-density suffix (_w<stride>, _c<copies>): the cnn runs once per base."""
+    return re.sub(r"(_w\d+)?(_c\d+)?$", "", setting)
+
+
 def summarize_runs(runs: list[dict]) -> dict:
     """Per (column, setting): mean/std over seeds of each metric's Average and per task, and the
     pooled per-trajectory scores (keyed by seed) for pairing."""
@@ -358,12 +367,21 @@ def main(argv=None) -> int:
     ap.add_argument("--pretrain-seed", type=int, default=None,
                     help="pretrain the world model once with this seed and share it across value seeds "
                          "(default: once per value seed)")
+    ap.add_argument("--window-stride", type=int, default=None,
+                    help="encode.window_stride of the WVM columns (default: the demo recipe's); names the setting")
+    ap.add_argument("--copies", type=int, default=None,
+                    help="encode.copies of the WVM columns (augmented passes, encode.shift px); names the setting")
     ap.add_argument("--curate-cli", default=f"{sys.executable} -m curate.cli")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--no-report", action="store_true",
                     help="run and record, no tables (for several harness processes on one --out; a last run "
                          "without it, all steps done, writes results.md)")
     a = ap.parse_args(argv)
+    suffix = ""
+    if a.window_stride:
+        ENCODE_OVERRIDES["window_stride"], suffix = a.window_stride, f"_w{a.window_stride}"
+    if a.copies:
+        ENCODE_OVERRIDES["copies"], suffix = a.copies, suffix + f"_c{a.copies}"
     CNN_STEPS, WVM_STEPS = a.cnn_steps or CNN_STEPS, a.wvm_steps or WVM_STEPS
     VAE_STEPS, VIDEO_STEPS = a.vae_steps, a.video_steps
     a.out.mkdir(parents=True, exist_ok=True)
@@ -374,7 +392,7 @@ def main(argv=None) -> int:
     skipped: dict = dict(prev.get("skipped") or {})
     eval_ing = eval_ingest(run, a.data, a.out, a.tasks)
     ann_all = eval_annotations(a.data, a.tasks, a.out)
-    settings = [(f"k{k}", [source(a.data, "value", t, k) for t in a.tasks], ann_all, None) for k in a.k]
+    settings = [(f"k{k}{suffix}", [source(a.data, "value", t, k) for t in a.tasks], ann_all, None) for k in a.k]
     if a.transfer:
         for held in a.tasks:
             others = [t for t in a.tasks if t != held]
@@ -382,10 +400,12 @@ def main(argv=None) -> int:
             for n in (0, 10):
                 srcs = [source(a.data, "value", t, a.k[0]) for t in others] + (
                     [source(a.data, "value", held, n)] if n else [])
-                settings.append((f"xfer_{held}_k{a.k[0]}_n{n}", srcs, ann, held))
+                settings.append((f"xfer_{held}_k{a.k[0]}_n{n}{suffix}", srcs, ann, held))
     for col in a.columns:
         for seed in a.seeds:
             for setting, srcs, ann, held in settings:
+                if col == "cnn":  # no VAE windows: one run per base setting
+                    setting = base_setting(setting)
                 key = (col, setting, seed)
                 name = f"{setting}_s{seed}"
                 if col in DOMAIN:
@@ -438,7 +458,7 @@ def main(argv=None) -> int:
             a_sc, b_sc = {}, {}
             for (c2, s2, sd), r2 in runs.items():
                 if c2 == col and s2 == setting:
-                    ref = runs.get((vs, setting, sd)) if vs == "cnn" else r2
+                    ref = runs.get((vs, base_setting(setting), sd)) if vs == "cnn" else r2
                     if ref is None:
                         continue
                     a_sc.update({(sd, *k): v for k, v in per_trajectory(Path(r2["dir"])).items()})
