@@ -18,6 +18,9 @@ import logging
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
+from .errors import CurateError, OutputRefused, StageError
+from .output_lock import _alive, _proc_start
+from .outputs import check_config, ledger_files
 from .storage import (LEDGER, LOCK, MANIFEST, _fs, _key, is_remote, is_temp_key, listing, local_copy, publish, publish_tree, read_json, remove)
 
 log = logging.getLogger(__name__)
@@ -50,8 +53,6 @@ def owned_objects(uri: str, owned: Iterable[str]) -> dict[str, str]:
 
 
 def check_remote_location(uri: str, guarded: Iterable[tuple[str, Any]]) -> None:
-    from .outputs import OutputRefused
-
     u = uri.rstrip("/") + "/"
     for what, g in guarded:
         if g is None or not is_remote(g):
@@ -64,8 +65,6 @@ def check_remote_location(uri: str, guarded: Iterable[tuple[str, Any]]) -> None:
 def inspect_remote(uri: str, stage: str) -> dict | None:
     """The prefix's manifest (None: nothing there); refuses a prefix curate did not write or another
     stage's (:func:`curate.outputs.inspect_output` on the bucket listing)."""
-    from .outputs import OutputRefused
-
     m = read_json(f"{uri}/{MANIFEST}")
     if m is None:
         foreign = [r for r in listing(uri) if not is_temp_key(r) and r != LOCK]
@@ -88,9 +87,6 @@ class RemoteLock:
         self.me: dict | None = None
 
     def check(self) -> None:
-        from .errors import OutputRefused
-        from .output_lock import _alive
-
         info = read_json(self.uri)
         if info and _alive(info):
             raise OutputRefused(f"{self.uri.rsplit('/', 1)[0]}: being written by another curate run (pid "
@@ -98,8 +94,6 @@ class RemoteLock:
                                 f"or delete {self.uri} if that run is gone")
 
     def __enter__(self) -> "RemoteLock":
-        from .output_lock import _proc_start
-
         self.check()
         self.me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
                    "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "nonce": uuid.uuid4().hex}
@@ -117,16 +111,11 @@ def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_h
                      lock: bool = True) -> dict | None:
     """:func:`curate.outputs.preflight` on the bucket (nothing written); a bucket that cannot be
     reached (credentials, endpoint) is one line, before Ray starts."""
-    from .errors import CurateError
-    from .outputs import OutputRefused
-
     try:
         return _preflight_remote(uri, stage, guarded, overwrite=overwrite, config_hash=config_hash, lock=lock)
     except (OutputRefused, CurateError):
         raise
     except Exception as exc:
-        from .errors import StageError
-
         raise StageError(f"{uri}: the output cannot be checked ({type(exc).__name__}: "
                          f"{(str(exc).splitlines() or [''])[0]}); check AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / "
                          "AWS_ENDPOINT_URL and the bucket") from exc
@@ -134,8 +123,6 @@ def preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_h
 
 def _preflight_remote(uri: str, stage: str, guarded, *, overwrite: bool, config_hash: str | None,
                       lock: bool = True) -> dict | None:
-    from .outputs import check_config
-
     check_remote_location(uri, guarded)
     m = inspect_remote(uri, stage)
     if lock:
@@ -149,8 +136,6 @@ def open_remote_output(stage, *, overwrite: bool, config_hash: str, owned: Itera
     """:func:`curate.outputs.open_output` for an output in a bucket: check, lock, clear the listed
     keys on --overwrite, drop curate's stale temporary keys, wipe the local scratch folder and fill
     it with the bucket's ledger (what is done), publish a first manifest when there is none."""
-    from .outputs import ledger_files
-
     uri = stage.remote_out
     owned = tuple(dict.fromkeys([*owned, MANIFEST, LEDGER, "errors.parquet"]))
     guarded = list(stage.guarded_paths())
@@ -322,8 +307,6 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
         echo(COPY_LINE.format(compact=" (--compact: only the kept packets)" if cfg.compact else ""))
     old = inspect_remote(uri, "filter")
     if old is not None and overwrite:  # the whole output is replaced: only when it holds nothing but its own keys
-        from .outputs import OutputRefused
-
         listed = set(old.get("files") or [MANIFEST])
         extra = sorted(r for r in listing(uri) if r not in listed and r != LOCK and not is_temp_key(r))
         if extra:

@@ -22,10 +22,13 @@ from pathlib import Path
 import click
 
 from . import __version__
+from . import recipe as rcp
 from .errors import CurateError, os_error_line
+from .raycluster import init_ray, ray_is_up, shutdown_ray
 from .recipe import RecipeError
 from .requires import COMMANDS, need, set_command
-from .stage import EXIT_USAGE, RunOptions, StageError, StageReport
+from .stage import EXIT_USAGE, RunOptions, StageError, StageReport, progress_note, reset_progress, run_stage
+from .storage import is_remote
 
 
 @dataclass
@@ -137,9 +140,6 @@ def _error_line(exc: BaseException) -> str:
 def _guarded(f, g: Globals, params: dict) -> int:
     """Run a command; expected errors → one line + exit 2; signals → stop, shut Ray down,
     say what is done and how to resume, exit 130 / 143. Never a traceback unless --verbose."""
-    from .raycluster import ray_is_up
-    from .stage import reset_progress
-
     reset_progress()
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     install_signal_handlers()
@@ -167,8 +167,6 @@ def _guarded(f, g: Globals, params: dict) -> int:
 def _shutdown(code: int, stop_ray: bool = True, previous: dict | None = None) -> int:
     """Shut down the Ray this process started, with Ctrl-C / SIGTERM deferred: a signal during
     shutdown no longer interrupts it (no half-stopped Ray, no atexit traceback); it sets the code."""
-    from .raycluster import ray_is_up, shutdown_ray
-
     got: list[int] = []
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda signum, frame: got.append(signum))
@@ -189,8 +187,6 @@ def _shutdown(code: int, stop_ray: bool = True, previous: dict | None = None) ->
 
 
 def _interrupted_line(code: int) -> str:
-    from .stage import progress_note
-
     what = "Ctrl-C" if code == 130 else "SIGTERM"
     return f"interrupted ({what}): stopped, Ray shut down; {progress_note()}"
 
@@ -200,8 +196,6 @@ def run_options(g: Globals) -> RunOptions:
 
 
 def start_ray(g: Globals) -> None:
-    from .raycluster import init_ray
-
     init_ray(address=g.address, num_cpus=g.num_cpus, connect_timeout=g.connect_timeout)
     install_signal_handlers()
 
@@ -213,8 +207,6 @@ def finish(report: StageReport) -> None:
 
 
 def _run(stage, g: Globals) -> StageReport:
-    from .stage import run_stage
-
     return run_stage(stage, run_options(g))
 
 
@@ -235,7 +227,7 @@ def _source_spec(spec: str) -> dict:
         raise RecipeError(f"--source {spec!r}: expected FORMAT:PATH, e.g. roboreward:/data/rr")
     fmt, path = spec.split(":", 1)
     if fmt.startswith("lerobot"):  # lerobot:ORG/NAME -> $HF_LEROBOT_HOME/ORG/NAME (offline)
-        from .lerobot import hub
+        from .lerobot import hub  # why local: it loads numpy and pyarrow, which `curate --help` never needs
 
         path = hub.resolve(path)
     name = re.sub(r"[^A-Za-z0-9_-]+", "_", Path(path.rstrip("/")).name).strip("_") or fmt
@@ -244,8 +236,6 @@ def _source_spec(spec: str) -> dict:
 
 def load_recipe(recipe_path, overrides, *, out=None, sources=(), fps=None, resolution=None) -> dict:
     """A recipe file and/or command-line sources, with the overrides applied, validated."""
-    from . import recipe as rcp
-
     if recipe_path is None and not sources:
         raise RecipeError("give a recipe file or at least one --source FORMAT:PATH")
     raw = rcp.read_raw(recipe_path) if recipe_path else {}
@@ -264,9 +254,7 @@ def load_recipe(recipe_path, overrides, *, out=None, sources=(), fps=None, resol
 def shown_default(key: str):
     """click's ``show_default`` for the recipe key ``key`` (``section.name``): the schema's default as
     text, or False where the schema has none (the help text then says what applies)."""
-    from .recipe import schema_default
-
-    d = schema_default(key)
+    d = rcp.schema_default(key)  # looked up on the module at call time (tests swap the schema's defaults)
     if d is None:
         return False
     return json.dumps(d) if isinstance(d, (bool, list, dict)) else str(d)
@@ -316,7 +304,6 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
 
 # the commands register themselves on ``main`` (imported last: they use the helpers above)
 from . import cli_data, cli_model, cli_results  # noqa: E402, F401
-from .storage import is_remote
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -39,6 +39,7 @@ def ingest_cmd(g: Globals, recipe, sources, fps, resolution, out, encode, vae_mo
     \b
     Example: curate ingest --source lerobot:/data/my_dataset --fps 2 --out out
     """
+    # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
     from .stages.encode import NO_VAE_LINE, EncodeStage, encode_out_dir, random_vae_line, vae_configured
     from .stages.ingest import IngestStage, check_sources, ingest_out_dir
 
@@ -92,6 +93,7 @@ def synth_cmd(g: Globals, out, episodes, seed, fps, resolution, types, families,
     \b
     Example: curate synth --out data/synth --episodes 30 --codec h264
     """
+    # why local: loads OpenCV + PyAV: the video extra, which requires checks first
     from .synth import run_synth
 
     w, h = resolution
@@ -116,6 +118,7 @@ def check_cmd(g: Globals, dataset, source_roots, trace, as_json):
     \b
     Example: curate check out/filtered --trace
     """
+    # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
     from .stages.check import run_check
 
     srcs = None

@@ -31,6 +31,7 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
     \b
     Example: curate train recipe.yaml --steps 2000 --lr 1e-4
     """
+    # why local: loads numpy; imported when run (`curate --help` stays light; tests swap run_train)
     from .stages.train import run_train, train_out_dir
 
     # the named options after --set: they win
@@ -81,6 +82,7 @@ def score_cmd(g: Globals, recipe, checkpoint, ingest_dir, out, stride, steps, sa
     \b
     Example: curate score recipe.yaml --checkpoint out/train/final --stride 2
     """
+    # why local: loads torch: the model extra, which requires checks first
     from .stages.score import ScoreStage, quality_out_dir
 
     named = {"checkpoint": checkpoint, "ingest": ingest_dir, "stride": stride, "steps": steps, "samples": samples,
@@ -133,6 +135,7 @@ def pretrain_vae_cmd(g: Globals, recipe, out, steps, overrides):
     \b
     Example: curate pretrain vae recipe.yaml --steps 500
     """
+    # why local: loads torch: the model extra, which requires checks first
     from .stages.pretrain import run_pretrain_vae
 
     r = _pretrain_recipe(recipe, out, steps, overrides, "vae")
@@ -150,6 +153,7 @@ def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
     \b
     Example: curate pretrain video recipe.yaml --steps 500
     """
+    # why local: fit / pretrain load torch: the model extra, which requires checks first
     from .stages.encode import EncodeStage
     from .stages.fit import value_recipe
     from .stages.ingest import ingest_out_dir
@@ -180,6 +184,7 @@ def fit_cmd(g: Globals, recipe, out, overrides):
     \b
     Example: curate fit recipe.yaml --out out
     """
+    # why local: loads torch: the model extra, which requires checks first
     from .stages.fit import run_fit
 
     if recipe is None:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_USAGE, StageError
 from .storage import is_remote
@@ -75,6 +76,7 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
     \b
     Example: curate filter out/quality --top 0.5 --out out/filtered
     """
+    # why local: loads numpy/pyarrow; imported when run (`curate --help` light; tests swap run_filter)
     from .stages.filter import FilterConfig, run_filter
 
     rules = [n for n, on in (("binary", binary), ("awr", awr), ("episodes", episodes_rule)) if on]
@@ -83,8 +85,6 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
     r = None
     fsec: dict = {}
     if recipe:
-        from . import recipe as rcp
-
         r = rcp.load(recipe)
         fsec = dict(r.get("filter") or {})
     srcs = {}
@@ -93,6 +93,7 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
             raise StageError(f"--source {s!r}: expected NAME=PATH")
         k, v = s.split("=", 1)
         if v.startswith("lerobot:"):
+            # why local: hub loads numpy/pyarrow; only for a lerobot:ORG/NAME source
             from .lerobot import hub
 
             v = hub.resolve(v)
@@ -121,6 +122,7 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
                f"({tot['bytes_linked']:,} bytes linked, {tot['bytes_copied']:,} copied, 0 re-encoded)"
                + (" [already done]" if rep.get("already_done") else ""), err=True)
     for spec in repo_ids:
+        # why local: hub loads numpy/pyarrow; only for --repo-id
         from .lerobot import hub
 
         name, rid = spec.split("=", 1) if "=" in spec else (None, spec)
@@ -167,6 +169,7 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
     \b
     Example: curate bench --values out/quality --annotations data/synth/annotations.parquet --out out/bench
     """
+    # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
     from .stages.bench import run_bench
 
     if values and Path(values).is_dir():
@@ -211,6 +214,7 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     """
     import json
 
+    # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
     from .stages.report import build_report, find_filter_report
 
     qd = Path(quality_dir)
@@ -255,6 +259,7 @@ def demo_cmd(g: Globals, out, quick, train, overrides):
     \b
     Example: curate demo --out out/demo --quick
     """
+    # why local: loads torch: the model extra, which requires checks first
     from .stages.demo import format_summary, run_demo
 
     start_ray(g)

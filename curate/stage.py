@@ -32,8 +32,10 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from . import manifest as manifests
+from . import outputs
 from .errors import StageError  # noqa: F401  (defined at the bottom floor; re-exported)
 from .manifest import config_digest
+from .raycluster import init_ray
 from .progress import _PROGRESS, _Progress, progress_note, reset_progress  # noqa: F401
 from .storage import is_remote
 from .bucket import (fetch_parts, open_remote_output, preflight_remote, publish_changed, publish_files, scratch_for,
@@ -208,8 +210,6 @@ class StageReport:
 def check_output(stage: Stage, opts: RunOptions, config: bool = True) -> None:
     """The output checks that write nothing (location, ownership, configuration): the CLI calls
     this before it starts Ray; :func:`run_stage` repeats them under the folder's lock."""
-    from . import outputs
-
     if getattr(stage, "remote_out", None):
 
         preflight_remote(stage.remote_out, stage.name, stage.guarded_paths(), overwrite=opts.overwrite,
@@ -236,8 +236,6 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
 
     The output folder is checked, locked and claimed first (:func:`curate.outputs.open_output`:
     never a source or input, only a folder this stage wrote, --overwrite deletes only listed files)."""
-    from . import outputs
-
     opts = opts or RunOptions()
     if getattr(stage, "remote_out", None):  # an object store: the same rules over the bucket listing
 
@@ -250,9 +248,9 @@ def run_stage(stage: Stage, opts: RunOptions | None = None) -> StageReport:
 
 
 def _run_claimed(stage: Stage, opts: RunOptions, claim) -> StageReport:
+    # why local: a true cycle — actor_pool and ledger import Stage, ErrorRow, UnitResult from this module
     from .actor_pool import _execute, _resources, _slots
     from .ledger import _load_done, _record, write_errors
-    from .raycluster import init_ray
 
     t0 = time.monotonic()
     out = stage.out_dir

@@ -30,6 +30,8 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterable
 
+from .errors import InputError
+
 log = logging.getLogger(__name__)
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*)://")
@@ -62,8 +64,6 @@ def _fs(uri: str):
 
         return fsspec.core.url_to_fs(str(uri))
     except ImportError as exc:
-        from .errors import InputError
-
         raise InputError(f"cannot open {uri}: {exc} — install the object-store extra: pip install 'curate[s3]'") \
             from exc
 
