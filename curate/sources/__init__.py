@@ -15,6 +15,7 @@ from curate.sources.errors import BadMetadata, SourceError
 from curate.sources.egodex import EgoDexReader
 from curate.sources.lerobot_v21 import LeRobotV21Reader
 from curate.sources.lerobot_v30 import LeRobotV30Reader
+from curate.sources.remote import remote_reader
 from curate.sources.roboreward import RoboRewardReader
 from curate.sources.videofolder import VideoFolderReader
 from ..storage import is_remote
@@ -60,7 +61,6 @@ def _lerobot_version(root: str) -> str:
 def get_reader(cfg: SourceConfig) -> SourceReader:
 
     if is_remote(cfg.path):  # s3://… (LeRobot only): metadata copied, videos read by ranged requests
-        from curate.sources.remote import remote_reader
         return remote_reader(cfg)
     fmt = cfg.format.lower()
     if fmt in ("lerobot", "lerobot-v2.1", "lerobot-v2", "lerobot-v3.0", "lerobot-v3"):

@@ -12,9 +12,10 @@ import dataclasses
 from typing import Iterator
 
 from curate import storage
+from curate.errors import InputError
 from curate.paths import check_relative
 from curate.sources.base import EpisodeRef, SourceConfig
-from curate.sources.errors import MissingVideo
+from curate.sources.errors import BadMetadata, MissingVideo
 from curate.sources.lerobot_v21 import LeRobotV21Reader
 from curate.sources.lerobot_v30 import LeRobotV30Reader
 from curate.video import Frame, decode_resampled
@@ -53,9 +54,6 @@ class _RemoteLeRobot:
 
 def remote_reader(cfg: SourceConfig):
     """The reader of a source whose ``path`` is a URI (LeRobot v2.1 / v3.0 only)."""
-    from curate.errors import InputError
-    from curate.sources.errors import BadMetadata
-
     fmt = cfg.format.lower()
     if not fmt.startswith("lerobot"):
         raise InputError(f"source {cfg.name!r}: format {cfg.format} is read from local paths only; object-store "

@@ -43,9 +43,14 @@ from typing import Any
 import numpy as np
 
 from .. import atomic
+from ..framestore import decode_frames, iter_samples, sample_meta
 from ..recipe import section_defaults, setting
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
 from ..storage import is_remote, join, local_copy
+from ..value.augment import choose_pattern, shift_frames
+from ..value.roles import select_episodes, selection_config
+from ..value.windows import H, train_anchors
+from .ingest import source_roots
 
 ENCODE_DEFAULTS: dict[str, Any] = section_defaults("encode")  # recipe.schema.json $defs.encode
 MODEL_ENCODER_DEFAULTS: dict[str, Any] = {k: section_defaults("model")[k] for k in (
@@ -140,8 +145,6 @@ class EncodeStage(Stage):
             raise StageError(f"resolution {res}: the Wan VAE needs multiples of 16 (or pass --no-encode)")
 
     def guarded_paths(self) -> list:
-        from .ingest import source_roots
-
         return [("ingest folder", self.ingest_uri or self.ingest_dir)] + source_roots(self.recipe)
 
     @property
@@ -155,7 +158,6 @@ class EncodeStage(Stage):
         enc = {k: v for k, v in self.enc.items() if k not in ("gpus_per_worker", "cpus_per_worker", "max_workers")}
         man = self.ingest_dir / "_manifest.json"
         ingest_hash = json.loads(man.read_text()).get("config_hash") if man.exists() else None
-        from ..value.roles import selection_config
 
         enc.pop("purpose")
         cfg = {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
@@ -165,6 +167,7 @@ class EncodeStage(Stage):
 
     # ------------------------------------------------------------------ plan
     def _save_encoders(self) -> dict:
+        # why local: textstore loads torch; importing this module stays torch-free (`import torch` is local too)
         from ..textstore import save_text_encoder, save_vae
 
         vae_cfg = self.out_dir / "vae" / "config.json"
@@ -191,8 +194,6 @@ class EncodeStage(Stage):
         pools = set(self.enc["pools"])
         chosen = [r for r in ok if (r["pool"] or "train") in pools]
         try:  # sources[].role / value_episodes (curate.value.roles)
-            from ..value.roles import select_episodes
-
             chosen = select_episodes(self.recipe, chosen, self.enc["purpose"])
         except ValueError as e:
             raise StageError(str(e)) from None
@@ -244,6 +245,7 @@ class EncodeWorker(Worker):
     def __init__(self, stage: EncodeStage):
         import torch
 
+        # why local: textstore loads torch, like the import above (a worker's, not the driver's)
         from ..textstore import load_vae
 
         self.stage = stage
@@ -266,6 +268,7 @@ class EncodeWorker(Worker):
         return self._run_episodes(unit)
 
     def _run_text(self, unit: Unit) -> UnitResult:
+        # why local: textstore loads torch (a worker's import, not the driver's)
         from ..textstore import load_text_encoder, write_table
 
         st = self.stage
@@ -283,11 +286,9 @@ class EncodeWorker(Worker):
     def _run_episodes(self, unit: Unit) -> UnitResult:
         import torch
 
-        from ..framestore import decode_frames, iter_samples, sample_meta
+        # why local: shards and value.encoding load torch (a worker's imports, not the driver's)
         from ..shards import BoundedShardWriter, encode_sample, sample_key
-        from ..value.augment import choose_pattern, shift_frames
         from ..value.encoding import encode_windows, window_clips
-        from ..value.windows import H, train_anchors
 
         st, enc = self.stage, self.stage.enc
         wanted = {e["episode_key"]: e for e in unit.payload["episodes"]}

@@ -67,8 +67,8 @@ from typing import Any
 
 import numpy as np
 
-from .. import __version__, atomic, manifest as manifests
-from ..lerobot import cut, lineage, rabc, runs as chunk_runs
+from .. import __version__, atomic, manifest as manifests, output_lock, outputs
+from ..lerobot import card, cut, lineage, rabc, runs as chunk_runs, sidecars
 from ..recipe import section_defaults
 from ..stage import StageError
 from .filter_inputs import (Prepared, _action_chunk, _catalog, find_catalog, find_sources,  # noqa: F401
@@ -162,8 +162,6 @@ def _check_out(out: Path, guarded: list, overwrite: bool) -> dict | None:
     parent of one; only an empty folder or an earlier filter output, and on --overwrite one that
     holds nothing but the files its manifest lists (the whole folder is replaced). Returns the
     earlier manifest (None: absent or empty)."""
-    from .. import outputs
-
     outputs.check_location(out, guarded)
     if not overwrite:
         return outputs.inspect_output(out, "filter")
@@ -204,7 +202,6 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     guarded = [("input quality folder", qdir), ("catalog folder", cat_path.parent)] + [
         (f"source dataset root of {n!r}", s.get("path")) for n, s in sorted(specs.items())]
     old = _check_out(out, guarded, overwrite)
-    from .. import output_lock, outputs
 
     lock = output_lock.OutputLock(out, out.parent / f".{out.name}.lock.json")
     lock.check()
@@ -305,7 +302,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
 
 def _finish_dataset(root: Path, report: dict, ds: dict, cfg: FilterConfig, qdir: Path) -> None:
     """--compact (cut mode: videos by packet copy, sidecars re-stamped) and the dataset card."""
-    from ..lerobot import card, compact
+    from ..lerobot import compact  # why local: it loads PyAV (lerobot.writer); only --compact needs it
 
     if cfg.compact and report["mode"] == "cut":
         try:
@@ -333,8 +330,6 @@ def _chunk_totals(datasets: dict) -> dict:
 
 
 def _sidecar_names(value) -> list[str]:
-    from ..lerobot import sidecars
-
     return list(sidecars.ALL if value is not None else (sidecars.PROGRESS_ALIAS, sidecars.WEIGHTS, sidecars.LINEAGE))
 
 

@@ -16,10 +16,13 @@ import pyarrow.parquet as pq
 
 from ..errors import InputError, first_line
 from ..lerobot import cut
+from ..sources import get_reader
+from ..sources.base import EpisodeRef, SourceConfig
+from ..sources.errors import PathEscapes
 from ..stage import StageError
 from .filter_quality import Quality, _problem_list
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # why: annotations only; filter imports this module (a true cycle)
     from .filter import FilterConfig
 
 
@@ -144,7 +147,6 @@ def prepare_dataset(name: str, spec: dict, cat: pa.Table | None, q: Quality, q_e
     if probs:
         return None, probs
     ci = np.array([pos_in_cat[k] for k in keys], np.int64)
-    from ..sources.errors import PathEscapes
 
     try:
         if fmt.startswith("lerobot"):
@@ -224,9 +226,6 @@ def _file_source(name: str, fmt: str, root: str, cat: pa.Table, ci: np.ndarray, 
 
 
 def _egodex_frame_data(name: str, root: str, spec: dict):
-    from ..sources import get_reader
-    from ..sources.base import EpisodeRef, SourceConfig
-
     opts = {k: v for k, v in spec.items() if k not in ("format", "path", "name")}
     reader = get_reader(SourceConfig(name=name, format="egodex", path=root, options=opts))
 

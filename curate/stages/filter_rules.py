@@ -30,7 +30,7 @@ from ..errors import InputError
 from ..value.advantage import awr_weights, filter_weights, top_fraction_threshold
 from .filter_quality import Quality, _episode_quality
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # why: annotations only; filter imports this module (a true cycle)
     from .filter import FilterConfig
 
 MODES = ("cut", "weights")

@@ -19,12 +19,16 @@ from typing import Any
 from .. import atomic
 from ..framestore import JpegAccumulator, ShardWriter
 from ..recipe import setting
+from ..paths import safe_join
 from ..requires import need
-from ..sources import source_requires
+from ..sources import get_reader, source_requires
+from ..sources.base import ListingError, SourceConfig
+from ..sources.errors import BadMetadata, NonFiniteFeature, SourceError
 from ..sources.finite import non_finite_by_episode, non_finite_frames, non_finite_message
 from ..splits import holdout_mask
-from ..stage import ErrorRow, Plan, Stage, Unit, UnitResult, Worker
+from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
 from ..storage import is_remote, join, readable
+from ..video import set_decoder_threads
 
 CATALOG_COLUMNS: dict[str, str] = {
     "episode_key": "string", "dataset": "string", "format": "string", "embodiment": "string",
@@ -43,8 +47,6 @@ def task_key(task: str) -> str:
 
 
 def source_config(src: dict):
-    from ..sources.base import SourceConfig
-
     core = {"name", "format", "path", "fps", "camera", "splits", "embodiment", "action_chunk"}
     options = {k: v for k, v in src.items() if k not in core}
     return SourceConfig(name=src["name"], format=src["format"], path=str(src["path"]), fps=float(src["fps"]),
@@ -110,9 +112,6 @@ class IngestStage(Stage):
         return source_roots(self.recipe)
 
     def plan(self) -> Plan:
-        from ..sources import get_reader
-        from ..sources.base import ListingError
-
         units: list[Unit] = []
         errors: list[ErrorRow] = []
         self._rows = []
@@ -184,8 +183,6 @@ class IngestWorker(Worker):
     """Decodes, resamples and stores the frames of one unit's episodes."""
 
     def __init__(self, stage: IngestStage):
-        from ..video import set_decoder_threads
-
         self.stage = stage
         self.readers: dict[str, Any] = {}
         # decoder threads = the cores this actor owns (FFmpeg's default, one per core of the
@@ -193,8 +190,6 @@ class IngestWorker(Worker):
         set_decoder_threads(max(1, int(stage.actor_cpus or stage.cpus_per_worker or 1)))
 
     def _reader(self, dataset: str):
-        from ..sources import get_reader
-
         if dataset not in self.readers:
             self.readers[dataset] = get_reader(source_config(self.stage.sources[dataset]))
         return self.readers[dataset]
@@ -248,9 +243,6 @@ class IngestWorker(Worker):
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from ..paths import safe_join
-        from ..sources.errors import BadMetadata
-
         key = (reader.root, ep.data_path)
         if getattr(self, "_nf_key", None) != key:
             p = safe_join(reader.root, ep.data_path)
@@ -273,8 +265,6 @@ class IngestWorker(Worker):
         """NaN / inf in the episode's float features: NonFiniteFeature (ingest.non_finite: drop,
         the default) or, with ``keep``, {column: frames} for the catalog labels."""
         import logging
-
-        from ..sources.errors import NonFiniteFeature, SourceError
 
         try:
             bad = self._non_finite(reader, ep)
@@ -315,8 +305,6 @@ def unreadable_sources(recipe: dict) -> dict[str, str]:
 def check_sources(recipe: dict) -> list[str]:
     """Raise :class:`StageError` (one line) when no source can be read; else the warnings
     for the unreadable ones (their errors also land in errors.parquet)."""
-    from ..stage import StageError
-
     for s in recipe.get("sources") or []:  # a family's optional package (EgoDex: h5py), before Ray starts
         need(*source_requires(str(s.get("format", ""))))
     bad = unreadable_sources(recipe)

@@ -52,9 +52,11 @@ import sys
 import time
 from pathlib import Path
 
-from .. import atomic, manifest as manifests
+from .. import atomic, manifest as manifests, outputs
 from ..recipe import setting
 from ..stage import StageError
+from . import fsdp
+from .ema import WeightEMA
 from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, _encode_dirs, build_model_config,  # noqa: F401
                            lr_at, model_config, seed_step, set_lr, train_config, train_config_hash, train_out_dir)
 from .train_data import ShardStream, collate  # noqa: F401
@@ -82,8 +84,6 @@ TRAIN_OUTPUTS = ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", 
 
 def _claim_output(recipe: dict, out: Path, overwrite: bool):
     """Check, lock and claim the training folder (:func:`curate.outputs.open_output`)."""
-    from .. import outputs
-
     return outputs.open_output(out, "train", guarded=[("encode folder", e) for e in _encode_dirs(recipe)],
                                overwrite=overwrite, config_hash=train_config_hash(recipe), owned=TRAIN_OUTPUTS)
 
@@ -102,7 +102,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
 def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Path | None, claim) -> dict:
     import torch
 
-    from .. import outputs
+    # why local: these load torch (models, shards, textstore); importing the module stays torch-free
     from ..models.checkpoint import build_wvm, load_wvm
     from ..shards import read_index, shard_paths
     from ..textstore import read_table
@@ -141,7 +141,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
 
     wan_dir = local_copy(m_cfg["wan_dir"]) if m_cfg["wan_dir"] else None  # s3://…: a cached read-only copy
     if cfg.video_init == "wan":
-        from .pretrain import check_wan_dir_encoders
+        from .pretrain import check_wan_dir_encoders  # why local: pretrain loads torch (curate.models)
 
         check_wan_dir_encoders(wan_dir, meta)
     torch.manual_seed(seed)
@@ -173,8 +173,6 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
         for p in model.parameters():  # identical start on every rank
             dist.broadcast(p.data, 0)
     if sharded:
-        from . import fsdp
-
         fsdp.shard(model, world, device.type)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), betas=tuple(t_cfg["betas"]),
@@ -185,8 +183,6 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
         opt.load_state_dict(opt_sd)
     ema = None
     if float(t_cfg["ema_decay"]) > 0:
-        from .ema import WeightEMA
-
         ema = WeightEMA([(n, p) for n, p in model.named_parameters() if p.requires_grad], float(t_cfg["ema_decay"]))
         if ck is not None:
             if not (ck / "ema.safetensors").exists():
@@ -211,7 +207,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     def unsharded(msd):
         if msd is None:
             return model
-        from ..models.wvm import WVM
+        from ..models.wvm import WVM  # why local: loads torch
 
         full = WVM(cfg).to(device)
         full.load_state_dict(msd)
@@ -301,7 +297,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
     msd, _ = gathered(with_opt=False)
     ema_sd = ema.full() if ema is not None else None
     if rank == 0:
-        from ..models.checkpoint import save_wvm
+        from ..models.checkpoint import save_wvm  # why local: loads torch
 
         msd = with_ema(msd, ema_sd)
         with atomic.atomic_path(out / "final") as tmp:
@@ -323,6 +319,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
 def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     """Entry point of ``curate train``: one process, or ``train.workers`` Ray Train workers."""
     if model_config(recipe)["preset"] == "cnn-baseline":  # the no-world-model reference: its own loop
+        # why local: a true cycle — train_cnn imports TRAIN_OUTPUTS from this module
         from .train_cnn import run_cnn_training
 
         return run_cnn_training(recipe, overwrite=overwrite, quiet=quiet)

@@ -31,18 +31,23 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import atomic, manifest as manifests
+from .. import atomic, manifest as manifests, outputs
+from ..framestore import decode_frames, iter_samples
 from ..manifest import config_digest
 from ..recipe import setting
 from ..stage import StageError
+from ..value.augment import choose_pattern
+from .ema import WeightEMA
+from .encode import encode_config, encoder_config, episode_progress, read_progress_labels
+from .train import TRAIN_OUTPUTS
+from .train_config import model_config, seed_step, set_lr, train_config, train_out_dir
+from .train_io import _optimizer_state, _optimizer_tensors, _truncate_log, log_step, read_log, write_csv_and_plot
+from .train_validation import _ingest_dir
 
 
 def _episodes(recipe: dict, ingest: Path) -> list[dict]:
     """Training episodes: {key, task_key, task, frames [T,R,R,3] uint8, progress [T] float32}."""
     import pyarrow.parquet as pq
-
-    from ..framestore import decode_frames, iter_samples
-    from .encode import encode_config, episode_progress, read_progress_labels
 
     cat_path = ingest / "episodes.parquet"
     if not cat_path.exists():
@@ -81,8 +86,7 @@ def _text_table(recipe: dict, episodes: list[dict], enc_dir: Path) -> dict:
     layout ``curate score`` loads next to a checkpoint); returns {task_key: [L, D]}."""
     import torch
 
-    from ..textstore import load_text_encoder, read_table, save_text_encoder, write_table
-    from .encode import encoder_config
+    from ..textstore import load_text_encoder, read_table, save_text_encoder, write_table  # why local: loads torch
 
     if not (enc_dir / "text" / "table.safetensors").exists():
         with atomic.atomic_path(enc_dir) as tmp:
@@ -96,8 +100,6 @@ def _text_table(recipe: dict, episodes: list[dict], enc_dir: Path) -> dict:
 
 
 def _config_hash(recipe: dict) -> str:
-    from .train_config import model_config, train_config
-
     t = {k: v for k, v in train_config(recipe).items()
          if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "compile")}
     blob = {"train": t, "model": model_config(recipe), "seed": setting(recipe, "seed"),
@@ -109,8 +111,6 @@ def _config_hash(recipe: dict) -> str:
 def sample_batch(episodes: list[dict], rng: np.random.Generator, B: int, L: int, rewind: float,
                  plateau: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """B training windows → (frames uint8 [B, L, R, R, 3], targets [B, L], task keys)."""
-    from ..value.augment import choose_pattern
-
     fr, tg, keys = [], [], []
     for _ in range(B):
         e = episodes[int(rng.integers(len(episodes)))]
@@ -144,11 +144,6 @@ def _shift(x, max_shift: int, gen):
 def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     """``curate train`` for ``model.preset: cnn-baseline``: the output folder checked, locked and
     claimed as for the WVM (:func:`curate.outputs.open_output`), then the loop (resumes)."""
-    from .. import outputs
-    from .train import TRAIN_OUTPUTS
-    from .train_config import train_config, train_out_dir
-    from .train_validation import _ingest_dir
-
     if int(train_config(recipe)["workers"]) > 1:
         raise StageError("model.preset cnn-baseline trains in one process (train.workers: 1)")
     with outputs.open_output(train_out_dir(recipe), "train", guarded=[("ingest folder", _ingest_dir(recipe))],
@@ -160,11 +155,9 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
+    # why local: curate.models loads torch, like the imports above
     from ..models import cnn_value as C
     from ..models.text import pad_embeddings
-    from .train_config import model_config, seed_step, set_lr, train_config, train_out_dir
-    from .train_io import _truncate_log, log_step, read_log, write_csv_and_plot
-    from .train_validation import _ingest_dir
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
     out, seed, chash = train_out_dir(recipe), int(setting(recipe, "seed")), _config_hash(recipe)
@@ -186,8 +179,6 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
                             weight_decay=float(t_cfg["weight_decay"]))
     ema = None
     if float(t_cfg["ema_decay"]) > 0:
-        from .ema import WeightEMA
-
         ema = WeightEMA(list(model.named_parameters()), float(t_cfg["ema_decay"]))
     step = 0
     rng = np.random.default_rng([seed, 7])
@@ -198,8 +189,6 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
         if st["config_hash"] != chash:
             raise StageError(f"{ck}: checkpoint of another configuration; pass --overwrite")
         model.load_state_dict(load_file(str(ck / "model.safetensors")))
-        from .train_io import _optimizer_state
-
         opt.load_state_dict(_optimizer_state(load_file(str(ck / "optimizer.safetensors")), st["optimizer"]))
         if ema is not None:
             ema.load(load_file(str(ck / "ema.safetensors")), int(st["ema_updates"]))
@@ -222,8 +211,6 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
     t0, last_print, step0 = time.monotonic(), 0.0, step
 
     def checkpoint(st: int) -> None:
-        from .train_io import _optimizer_tensors
-
         d = out / "checkpoints" / f"step_{st:07d}"
         with atomic.atomic_path(d) as tmp:
             C.save(model, tmp, metadata=meta)

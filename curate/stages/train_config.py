@@ -51,7 +51,7 @@ def seed_step(gen, seed: int, tag, step: int) -> None:
 
 
 def build_model_config(recipe: dict, text_dim: int | None = None, device_type: str = "cpu"):
-    from ..models.configs import get_wvm_config
+    from ..models.configs import get_wvm_config  # why local: curate.models loads torch
 
     m, t = model_config(recipe), train_config(recipe)
     video_init = m["video_init"] or ("wan" if m["wan_dir"] else "scratch")

@@ -7,6 +7,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ..framestore import iter_samples
 from ..stage import StageError
 
 
@@ -30,8 +31,6 @@ class ShardStream:
     @property
     def epoch_size(self) -> int:
         if self._epoch_size is None:  # not given (the shard index has it): count once
-            from ..framestore import iter_samples
-
             self._epoch_size = sum(1 for sh in self.shards for _ in iter_samples(sh))
         return self._epoch_size
 
@@ -41,8 +40,6 @@ class ShardStream:
         return epoch + e, p
 
     def _epoch(self, epoch: int) -> Iterator[dict]:
-        from ..framestore import iter_samples
-
         rng = np.random.default_rng([self.seed, epoch, 1])
         order = rng.permutation(len(self.shards))
         buf: list = []
@@ -59,7 +56,7 @@ class ShardStream:
 
     def iterate(self, epoch: int = 0, pos: int = 0) -> Iterator[tuple[dict, int, int]]:
         """Yields (raw sample, epoch, position after it) from (epoch, pos) on, forever."""
-        from ..shards import decode_sample
+        from ..shards import decode_sample  # why local: shards loads torch
 
         offset = 0  # samples of the global stream since the start position
         while True:
@@ -83,7 +80,7 @@ def collate(samples: list[dict], text_table: dict, text_len: int, h: int = 4) ->
     by definition, at inference too: ``model.prefix_keep_start`` never randomizes those)."""
     import torch
 
-    from ..models.text import pad_embeddings
+    from ..models.text import pad_embeddings  # why local: curate.models loads torch
 
     embs = [text_table[s["meta"]["task_key"]] for s in samples]
     text, lens = pad_embeddings(embs, text_len)

@@ -47,7 +47,7 @@ def save_checkpoint(out: Path, model, opt_sd: dict, trainer_state: dict, keep: i
     import torch
     from safetensors.torch import save_file
 
-    from ..models.checkpoint import save_wvm
+    from ..models.checkpoint import save_wvm  # why local: curate.models loads torch
 
     ck_dir = out / "checkpoints"
     final = ck_dir / f"step_{trainer_state['step']:07d}"
@@ -155,7 +155,7 @@ def log_step(flog, bar, row: dict, quiet: bool, last_print: float, total: int, m
 def _copy_encoders(enc_dirs: list[Path], out: Path) -> dict:
     """Copy the encoders (configs, small weights) and text table next to the checkpoints;
     several encode folders must share the VAE and text encoder, and their tables are merged."""
-    from ..textstore import file_sha256, read_table, write_table
+    from ..textstore import file_sha256, read_table, write_table  # why local: textstore loads torch
 
     first = enc_dirs[0]
     for e in enc_dirs[1:]:

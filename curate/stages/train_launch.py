@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .. import atomic
+from .. import atomic, outputs
 from .train_io import read_log
 
 
 def _ray_loop(config: dict) -> None:
     import ray.train
 
-    from .train import run_training
+    from .train import run_training  # why local: a true cycle — train imports this module
 
     ctx = ray.train.get_context()
     run_training(config["recipe"], overwrite=False, quiet=config["quiet"], rank=ctx.get_world_rank(),
@@ -30,7 +30,6 @@ def _fit_ray(recipe: dict, t: dict, out: Path, workers: int, quiet: bool, claim)
                                      resources_per_worker={"CPU": float(t["cpus_per_worker"])}),
         run_config=RunConfig(name="curate-train", storage_path=str((out / "_ray").resolve())))
     trainer.fit()
-    from .. import outputs
 
     man = outputs.read_manifest(out) or {}
     if man.get("stage") == "train":

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..framestore import read_episode
 from ..recipe import setting
+from ..value import metrics as M
 from .train_config import train_config
 
 log = logging.getLogger("curate.stages.train")
@@ -55,9 +57,8 @@ def run_validation(recipe: dict, model, out: Path, step: int, episodes: list[dic
     baseline for reference. Returns {step, episodes, metrics, baseline, curves}."""
     import torch
 
-    from ..framestore import read_episode
+    # why local: textstore and value.inference load torch, like the import above
     from ..textstore import load_vae, read_table
-    from ..value import metrics as M
     from ..value.inference import score_episode
 
     eps = validation_episodes(recipe) if episodes is None else episodes
