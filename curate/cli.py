@@ -307,7 +307,7 @@ from . import cli_data, cli_model, cli_results  # noqa: E402, F401
 
 
 if __name__ == "__main__":  # pragma: no cover
-    # `python -m curate.cli`: the commands registered on the imported module's group, not on __main__'s
+    # why local: `python -m curate.cli` runs this file as __main__; the commands register on curate.cli's group
     from curate.cli import main as _main
 
     _main()

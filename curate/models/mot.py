@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from .wan_dit import WanBlock, unheads
 
-if TYPE_CHECKING:  # lazy: annotations only; wvm imports this module (a real cycle)
+if TYPE_CHECKING:  # why: annotations only; wvm imports this module (a true cycle)
     from .wvm import WVM
 
 

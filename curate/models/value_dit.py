@@ -9,7 +9,7 @@ import torch.nn as nn
 
 from .wan_dit import Head, WanBlock, _time, pad_text, sinusoidal_embedding, xavier_linears
 
-if TYPE_CHECKING:  # lazy: annotations only; wvm imports this module (a real cycle)
+if TYPE_CHECKING:  # why: annotations only; wvm imports this module (a true cycle)
     from .wvm import WVMConfig
 
 

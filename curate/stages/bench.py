@@ -119,7 +119,7 @@ def baseline_curves(name: str, ann: list[dict], dataset_root=None) -> dict:
     for ds, rows in by_ds.items():
         if ds not in roots:
             raise ValueError(f"baseline {name!r} decodes frames: pass dataset_root for dataset {ds!r}")
-        from ..lerobot.episode_frames import iter_episode_frames  # lazy: PyAV, only for the motion baseline
+        from ..lerobot.episode_frames import iter_episode_frames  # why local: PyAV, only for the motion baseline
         want = {r["episode_index"]: r for r in rows}
         got = {}
         for ep, frames in iter_episode_frames(roots[ds], episodes=set(want)):

@@ -239,7 +239,7 @@ def _asset(name: str) -> str:
 def _maybe_rrd(folder: Path, recs: list[dict]) -> dict:
     """``episodes.rrd`` for Rerun users, only where rerun-sdk is installed (never required)."""
     try:
-        from .report_rrd import write_rrd  # lazy: it imports rerun-sdk, optional and never required
+        from .report_rrd import write_rrd  # why local: it imports rerun-sdk, optional and never required
     except ImportError:
         return {"written": False, "why": "rerun-sdk not installed"}
     return {"written": True, "file": "episodes.rrd", **write_rrd(folder / "episodes.rrd", folder, recs)}

@@ -42,13 +42,18 @@ from typing import Any
 
 from .. import __version__, atomic
 from ..errors import FrameStoreError
-from ..recipe import section_defaults, setting
+from ..framestore import decode_frames, iter_samples, sample_meta
+from ..models import cnn_value
+from ..models.checkpoint import check_wvm, load_wvm
+from ..models.cnn_value import CNNScoringEngine
+from ..recipe import recipe_hash, section_defaults, setting
 from ..textstore import file_sha256  # one file hash for checkpoints, catalogs, encoders
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker, split_evenly
 from .score_encoders import _load_text, _load_vae, check_text_spec, check_vae_spec  # noqa: F401
 from .score_tables import (COLUMNS, TABLES, _schema, episode_tables, lerobot_from_index,  # noqa: F401
                            segment_to_source, to_source_frames)
 from ..storage import is_remote, join, local_copy
+from ..value.inference import EpisodeInput, InferenceConfig, ScoringEngine
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +106,6 @@ class ScoreStage(Stage):
         self.gpus_per_worker = float(self.cfg["gpus_per_actor"] or 0)
         self.cpus_per_worker = float(self.cfg["cpus_per_actor"] or 1)
         self.max_workers = self.cfg["max_actors"]
-        from ..models import cnn_value
 
         # the no-world-model reference (model.preset cnn-baseline): frames in, no VAE
         self.cnn = cnn_value.is_checkpoint(self.checkpoint)
@@ -110,8 +114,6 @@ class ScoreStage(Stage):
             self.model_config = json.loads((self.checkpoint / "config.json").read_text())[cnn_value.CONFIG_KEY]
             self.vae_spec = None
         else:
-            from ..models.checkpoint import check_wvm
-
             # every file a worker would load is checked here, once, before any actor starts
             _, self.ck_metadata = check_wvm(self.checkpoint)
             self.model_config = json.loads((self.checkpoint / "config.json").read_text())["wvm_config"]
@@ -154,8 +156,6 @@ class ScoreStage(Stage):
         return ex is True or (ex is None and not self.gpus_per_worker)
 
     def provenance(self) -> dict:
-        from ..recipe import recipe_hash
-
         return {"model_config": self.model_config, "checkpoint": str(self.checkpoint),
                 "checkpoint_hash": self.checkpoint_hash, "vae": self.vae_spec, "text_encoder": self.text_spec,
                 "recipe_hash": recipe_hash(self.recipe), "config_hash": self.config_hash(),
@@ -232,9 +232,6 @@ class ScoreWorker(Worker):
     def __init__(self, stage: ScoreStage):
         import torch
 
-        from ..models.checkpoint import load_wvm
-        from ..value.inference import InferenceConfig
-
         self.stage = stage
         c = stage.cfg
         dev = c["device"]
@@ -252,8 +249,6 @@ class ScoreWorker(Worker):
                     setattr(stage, attr, {**spec, "dir": str(stage.checkpoint.parent) +
                                           str(spec["dir"])[len(str(was.parent)):]})
         if stage.cnn:
-            from ..models import cnn_value
-
             self.model, self.vae = cnn_value.load(stage.checkpoint, device=self.device), None
         else:
             self.model = load_wvm(stage.checkpoint, device=self.device).eval()
@@ -272,9 +267,6 @@ class ScoreWorker(Worker):
 
     def _inputs(self, eps: list[dict], result: UnitResult):
         """Stream the unit's episodes from the frame store, shard by shard (lazy decoding)."""
-        from ..framestore import decode_frames, iter_samples, sample_meta
-        from ..value.inference import EpisodeInput
-
         frames_dir = self.stage.ingest_dir / "frames"
         if getattr(self.stage, "ingest_uri", None):  # a bucket: this unit's shards, downloaded once per node
 
@@ -320,11 +312,8 @@ class ScoreWorker(Worker):
         st = self.stage
         result = UnitResult(unit.id, ok=True)
         done: dict[str, dict] = {}
-        if st.cnn:  # the cnn-baseline's engine: the same interface, frames in
-            from ..models.cnn_value import CNNScoringEngine as ScoringEngine
-        else:
-            from ..value.inference import ScoringEngine
-        engine = ScoringEngine(self.model, self.vae, self.icfg, device=self.device)
+        engine_cls = CNNScoringEngine if st.cnn else ScoringEngine  # the cnn-baseline's: same interface, frames in
+        engine = engine_cls(self.model, self.vae, self.icfg, device=self.device)
         for res in engine.run(self._inputs(unit.payload["episodes"], result)):
             e, store = res.meta["ep"], res.meta["store"]
             try:
