@@ -11,7 +11,9 @@ Pools (every seed is a function of (pool, task, episode number), fixed here befo
 * ``value/<task>``     value-training experts, episodes 0 … K-1 (K ≤ ``--k``); the K ∈ {10, 30, 100}
   subsets are prefixes (episode_index < K); scenes 2_000_000 + ...;
 * ``eval/<task>``      held-out evaluation: ``--n-eval`` each of expert, hesitation, retry
-  (half missed, half dropped) on new scenes 3_000_000 + ...
+  (half missed, half dropped) on new scenes 3_000_000 + ...;
+* ``confirm/<task>``   a second evaluation set like ``eval`` on scenes 4_000_000 + ..., made after a
+  sweep has chosen a configuration on ``eval``: the figure for the chosen one is measured here.
 
 Each dataset folder ``<pool>/<task>`` is a LeRobot v3.0 dataset (``observation.images.agentview``
 AV1 video at ``--res`` px, ``observation.state``, ``action`` at 10 fps) with
@@ -36,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 TASKS = ("Lift", "PickPlaceCan", "Stack")
-POOLS = ("eval", "value", "pretrain")
-SCENE_BASE = {"pretrain": 1_000_000, "value": 2_000_000, "eval": 3_000_000}
+POOLS = ("eval", "value", "pretrain", "confirm")
+SCENE_BASE = {"pretrain": 1_000_000, "value": 2_000_000, "eval": 3_000_000, "confirm": 4_000_000}
 SUBSAMPLE = 2  # 20 Hz control → 10 fps frames
 
 
@@ -45,7 +47,7 @@ def plan(pool: str, task: str, k: int, n_eval: int, n_pretrain: int) -> list[dic
     """The episode list of one (pool, task): behaviour, retry kind, scene seed, oracle rng seed."""
     if pool == "value":
         modes = [("expert", None)] * k
-    elif pool == "eval":
+    elif pool in ("eval", "confirm"):
         modes = ([("expert", None)] * n_eval + [("hesitation", None)] * n_eval
                  + [("retry", "missed" if i % 2 == 0 else "dropped") for i in range(n_eval)])
     else:  # pretrain: a third each, retries alternating
@@ -153,7 +155,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/robosuite"))
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
-    ap.add_argument("--pools", nargs="+", default=list(POOLS), choices=POOLS)
+    ap.add_argument("--pools", nargs="+", default=list(POOLS[:3]), choices=POOLS)
     ap.add_argument("--k", type=int, default=100, help="value-training experts per task")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation episodes per type per task")
     ap.add_argument("--n-pretrain", type=int, default=60, help="pretraining episodes per task")
