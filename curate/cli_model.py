@@ -10,7 +10,7 @@ import click
 from .cli import (Globals, PathOrURI, _run, command, finish, load_recipe, main, recipe_argument, run_options,
                   schema_option, set_option, start_ray, typed_overrides)
 from .recipe import RecipeError, setting
-from .stage import check_output
+from .stage import EXIT_PARTIAL, check_output
 
 
 
@@ -45,6 +45,10 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
     summary = run_train(r, overwrite=g.overwrite, quiet=g.verbosity < 0)
     click.echo(f"train: {summary.get('steps')} steps, final loss {summary.get('final_loss')}, "
                f"curves {train_out_dir(r) / 'log.jsonl'}, plot {summary.get('plot')}", err=True)
+    if summary.get("shards_skipped"):
+        click.echo(f"train: {summary['shards_skipped']} unreadable shard(s) left out: see "
+                   f"{train_out_dir(r) / 'errors.parquet'}", err=True)
+        sys.exit(EXIT_PARTIAL)
 
 
 @command("score")

@@ -55,11 +55,12 @@ from pathlib import Path
 from .. import atomic, manifest as manifests, outputs
 from ..recipe import setting
 from ..stage import StageError
+from ..ledger import write_errors
 from . import fsdp
 from .ema import WeightEMA
 from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, _encode_dirs, build_model_config,  # noqa: F401
                            lr_at, model_config, seed_step, set_lr, train_config, train_config_hash, train_out_dir)
-from .train_data import ShardStream, collate  # noqa: F401
+from .train_data import ShardStream, collate, readable_shards  # noqa: F401
 from .train_io import (_copy_encoders, _optimizer_state, _optimizer_tensors, _truncate_log, load_latest,  # noqa: F401
                        log_step, read_log, save_checkpoint, write_csv_and_plot)
 from .train_launch import _fit_ray, _ray_loop  # noqa: F401
@@ -104,7 +105,6 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
 
     # why local: these load torch (models, shards, textstore); importing the module stays torch-free
     from ..models.checkpoint import build_wvm, load_wvm
-    from ..shards import read_index, shard_paths
     from ..textstore import read_table
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
@@ -213,8 +213,12 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
         full.load_state_dict(msd)
         return full
 
-    stream = ShardStream([p for e in enc_dirs for p in shard_paths(e)], seed, int(t_cfg["shuffle_buffer"]), rank,
-                         world, epoch_size=sum(int(s["samples"]) for e in enc_dirs for s in read_index(e)) or None)
+    shards, n_samples, shard_errors = readable_shards(enc_dirs)
+    if rank == 0:
+        write_errors(out / "errors.parquet", shard_errors)
+        for e in shard_errors:
+            log.warning("train: left out %s: %s", e.item, e.message)
+    stream = ShardStream(shards, seed, int(t_cfg["shuffle_buffer"]), rank, world, epoch_size=n_samples or None)
     it = stream.iterate(epoch, pos)
     B, accum, total = int(t_cfg["batch_size"]), int(t_cfg["grad_accum"]), int(t_cfg["steps"])
     text_len = cfg.video.text_len
@@ -293,7 +297,7 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
             bar.close()
         if flog is not None:
             flog.close()
-    summary = {"steps": step, "seconds": time.monotonic() - t0}
+    summary = {"steps": step, "seconds": time.monotonic() - t0, "shards_skipped": len(shard_errors)}
     msd, _ = gathered(with_opt=False)
     ema_sd = ema.full() if ema is not None else None
     if rank == 0:

@@ -1,14 +1,43 @@
-"""The training data of ``curate train``: :class:`ShardStream` (the seeded, shuffled, rank-split
+"""The training data of ``curate train``: :func:`readable_shards` (the shards that can be read,
+and an error row for each one that cannot), :class:`ShardStream` (the seeded, shuffled, rank-split
 stream of encoded samples, resumable from a position) and :func:`collate` (samples → batch)."""
 from __future__ import annotations
 
+import tarfile
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
 from ..framestore import iter_samples
-from ..stage import StageError
+from ..stage import ErrorRow, StageError
+
+
+def readable_shards(encode_dirs: list[Path]) -> tuple[list[Path], int, list[ErrorRow]]:
+    """(shards, their samples, errors) of the encode folders' shard indexes. A shard that is
+    missing, not a readable tar, or holds fewer samples than its index lists is left out with an
+    error row (file and reason) instead of stopping the run mid-epoch; reading the tar headers
+    costs a fraction of one epoch."""
+    from ..shards import read_index  # why local: shards loads torch
+
+    good, n, errors = [], 0, []
+    for d in encode_dirs:
+        for s in read_index(d):
+            p = Path(d) / "shards" / s["shard"]
+            try:
+                with tarfile.open(p) as tf:
+                    got = sum(1 for m in tf.getmembers() if m.name.endswith(".json"))
+                if got < int(s["samples"]):
+                    raise ValueError(f"{got} samples, the shard index lists {s['samples']}")
+            except (OSError, tarfile.TarError, ValueError) as exc:
+                errors.append(ErrorRow.from_exception(s["shard"], "train", exc, item=str(p)))
+                continue
+            good.append(p)
+            n += int(s["samples"])
+    if not good:
+        raise StageError("no readable training shards: " + "; ".join(f"{e.item}: {e.message}" for e in errors)
+                         if errors else "no training shards (did `curate ingest` encode any window?)")
+    return good, n, errors
 
 
 class ShardStream:

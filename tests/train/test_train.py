@@ -297,3 +297,41 @@ def test_ema_weights_follow_the_formula_ship_in_final_and_resume(encoded, tmp_pa
     atomic.write_json(out / "latest.json", {"step": 2, "path": "checkpoints/step_0000002"})
     with pytest.raises(StageError, match="no ema.safetensors"):
         run_training(r, quiet=True)
+
+
+def test_unreadable_shard_is_left_out_with_an_error_row(encoded, tmp_path):
+    """A truncated or missing shard does not stop training mid-epoch: it is left out, recorded in
+    <train>/errors.parquet (shard and reason), and `curate train` exits 3 with a one-line summary;
+    with no readable shard at all it stops before training, naming each file."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from curate.shards import read_index
+    from curate.stages.train_data import readable_shards
+
+    root, _ = encoded
+    enc = tmp_path / "enc"
+    shutil.copytree(root / "encode", enc)
+    idx = read_index(enc)
+    bad = enc / "shards" / idx[0]["shard"]
+    bad.write_bytes(bad.read_bytes()[:700])  # cut inside the first sample
+    (enc / "shards" / idx[1]["shard"]).unlink()
+    shards, n, errors = readable_shards([enc])
+    assert [p.name for p in shards] == [s["shard"] for s in idx[2:]] and n == sum(s["samples"] for s in idx[2:])
+    assert {e.unit_id for e in errors} == {idx[0]["shard"], idx[1]["shard"]} and all(e.stage == "train" for e in errors)
+    r = _recipe(encoded, tmp_path / "o", steps=2, checkpoint_every=2)
+    r["train"]["encode_dir"] = str(enc)
+    rp = tmp_path / "r.yaml"
+    rp.write_text(yaml.safe_dump(r))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run([sys.executable, "-m", "curate.cli", "-q", "train", str(rp)], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert "2 unreadable shard(s) left out" in p.stderr and (tmp_path / "o" / "train" / "final").is_dir()
+    rows = pq.read_table(tmp_path / "o" / "train" / "errors.parquet").to_pylist()
+    assert sorted(r_["item"] for r_ in rows) == sorted(str(enc / "shards" / s["shard"]) for s in idx[:2])
+    for s in idx[2:]:
+        (enc / "shards" / s["shard"]).unlink()
+    with pytest.raises(StageError, match="no readable training shards"):
+        readable_shards([enc])
