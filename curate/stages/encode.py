@@ -160,6 +160,8 @@ class EncodeStage(Stage):
         ingest_hash = json.loads(man.read_text()).get("config_hash") if man.exists() else None
 
         enc.pop("purpose")
+        if int(enc["copies"]) == 1:  # no augmented pass: the windows (and the hash of earlier outputs) as before
+            enc.pop("copies"), enc.pop("shift")
         cfg = {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
                "resolution": list(self.recipe.get("resolution", [])), "ingest_config_hash": ingest_hash}
         sel = selection_config(self.recipe, self.enc["purpose"])  # None (the default) keeps old hashes

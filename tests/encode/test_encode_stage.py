@@ -217,3 +217,10 @@ def test_augmented_copies(encoded, tmp_path):
     assert shifted > 0
     enc = pq.read_table(tmp_path / "encode" / "encoded.parquet").to_pylist()
     assert sum(e["windows"] for e in enc) == len(aug)
+
+
+def test_copies_enter_the_config_hash_only_when_used(encoded):
+    root, _, _ = encoded
+    h = lambda **e: EncodeStage(root / "encode", tiny_recipe(root, **e), root / "ingest").config_hash()
+    assert h() == h(copies=1, shift=7)  # outputs written before encode.copies existed keep their hash
+    assert h(copies=2) != h() and h(copies=2, shift=2) != h(copies=2)
