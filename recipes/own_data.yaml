@@ -28,8 +28,8 @@ sources:
 ingest: {episodes_per_shard: 16}
 encode:                         # the value windows (paper: rewinding 0.5, plateau 0.1)
   window_stride: 1              # every frame anchors a window: with few episodes, density is what values learn from
-  copies: 2                     # + one augmented pass per episode (its own rewinding draws, shifted up to 4 px)
-  shift: 4                      # (both measured on robosuite: docs/results.md, "Value-window density")
+  # copies: 2 (+ one pass shifted up to encode.shift px) doubles encode time; within noise of stride 1 alone
+  # on robosuite (docs/results.md, "Value-window density")
   rewind_ratio: 0.5
   plateau_ratio: 0.1
   vae_mode: window
