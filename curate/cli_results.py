@@ -11,7 +11,7 @@ import click
 
 from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
-from .stage import EXIT_USAGE, StageError
+from .stage import EXIT_PARTIAL, EXIT_USAGE, StageError
 from .storage import is_remote
 from .bucket import filter_anywhere
 
@@ -148,6 +148,13 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
         click.echo(f"filter: frames with a full action chunk (H={','.join(map(str, ac['H']))}): "
                    f"{ac['full_chunk_fraction_source']:.1%} of the source, {ac['full_chunk_fraction_out']:.1%} "
                    "of the output", err=True)
+    if rep.get("errors"):  # the other datasets are complete; one line per dataset left out, then exit 3
+        for e in rep["errors"]:
+            click.echo(f"filter: error: {e['message']}", err=True)
+        click.echo(f"filter: {len(rep['errors'])} of {len(rep['errors']) + len(rep['datasets'])} datasets could not "
+                   f"be written (see {out}/errors.parquet); the others are complete — fix the input and rerun to "
+                   "redo them", err=True)
+        sys.exit(EXIT_PARTIAL)
 
 
 @command("bench")

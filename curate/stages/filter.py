@@ -60,6 +60,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,7 +71,9 @@ import numpy as np
 from .. import __version__, atomic, manifest as manifests, output_lock, outputs
 from ..lerobot import card, cut, lineage, rabc, runs as chunk_runs, sidecars
 from ..recipe import section_defaults
-from ..stage import StageError
+from ..ledger import write_errors
+from ..outputs import ERRORS
+from ..stage import ErrorRow, StageError
 from .filter_inputs import (Prepared, _action_chunk, _catalog, find_catalog, find_sources,  # noqa: F401
                             pd_fill, prepare_dataset)
 from .filter_quality import (MAX_LISTED, Quality, QualityMismatch, _read, load_quality)  # noqa: F401
@@ -206,12 +209,19 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     lock = output_lock.OutputLock(out, out.parent / f".{out.name}.lock.json")
     lock.check()
     if old is not None and not overwrite:
-        if old.get("config_hash") == chash and old.get("status") == "done" and (out / "filter_report.json").is_file():
+        same = old.get("config_hash") == chash
+        if same and old.get("status") == "done" and (out / "filter_report.json").is_file():
             log.info("%s: already done for this configuration (pass --overwrite to redo)", out)
             rep = json.loads((out / "filter_report.json").read_text())
             rep["already_done"] = True
             return rep
-        raise StageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
+        if not (same and old.get("status") == "partial"):
+            raise StageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
+        # the rerun of a partial output (some datasets failed) redoes it whole: the output is published as one
+        # folder, so the datasets that failed are retried and the rest rewritten identically
+        log.info("%s: an earlier run of this configuration left datasets out; redoing it", out)
+        overwrite = True
+        _check_out(out, guarded, overwrite)
 
     q = load_quality(qdir)
     t_load, c_load = time.monotonic() - t0, time.process_time() - c0
@@ -275,14 +285,21 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
         _check_out(out, guarded, overwrite)  # again, under the lock
         tmp.mkdir(parents=True)
         dropped: list = []  # one pyarrow table per output dataset
+        errors: list[ErrorRow] = []
         for p in prepared:
+            n_dropped = len(dropped)
             try:
                 report["datasets"][p.name] = _write_dataset(tmp / p.name, p, q, dec, rule, mode, cfg, prov, dropped)
                 _finish_dataset(tmp / p.name, report, report["datasets"][p.name], cfg, qdir)
-            except cut.CutError as e:  # the whole output is dropped: nothing partial is left
-                raise StageError(f"dataset {p.name!r} ({p.src.root}): {e} (nothing was written)") from e
-            except OSError as e:
-                raise StageError(f"dataset {p.name!r}: {e} (nothing was written)") from e
+            except (cut.CutError, DatasetFailed, OSError) as e:
+                # this dataset is left out whole (its partial folder is curate's own temp); the others go on
+                errors.append(ErrorRow(p.name, "filter", type(e).__name__, _dataset_error(p, e), str(p.src.root)))
+                report["datasets"].pop(p.name, None)
+                del dropped[n_dropped:]
+                shutil.rmtree(tmp / p.name, ignore_errors=True)
+        if errors and len(errors) == len(prepared):  # nothing could be written: no output at all
+            more = f" (and {len(errors) - 1} more datasets failed)" if len(errors) > 1 else ""
+            raise StageError(f"{errors[0].message}{more} (nothing was written)")
         tot = {k: sum(d[k] for d in report["datasets"].values()) for k in
                ("frames_source", "frames_out", "episodes_source", "episodes_out", "bytes_linked", "bytes_copied",
                 "bytes_reencoded")}
@@ -293,9 +310,13 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
         report["timings"] = {"load_quality": round(t_load, 3), "load_quality_cpu": round(c_load, 3),
                              "match": round(t_match, 3), "match_cpu": round(c_match, 3),
                              "cpu": round(time.process_time() - c0, 3)}
+        report["errors"] = [{"dataset": e.unit_id, "error_class": e.error_class, "message": e.message}
+                            for e in errors]
+        write_errors(tmp / ERRORS, errors)
         atomic.write_json(tmp / "filter_report.json", report)
-        manifest = manifests.finished(manifests.started("filter", chash, cfg.as_dict(), inputs), "done",
-                                      counts=tot, seconds=report["seconds"])
+        manifest = manifests.finished(manifests.started("filter", chash, cfg.as_dict(), inputs),
+                                      "partial" if errors else "done", counts={**tot, "n_errors": len(errors)},
+                                      seconds=report["seconds"])
         outputs.write_listing_manifest(tmp, manifest)
     return report
 
@@ -308,7 +329,7 @@ def _finish_dataset(root: Path, report: dict, ds: dict, cfg: FilterConfig, qdir:
         try:
             c = compact.compact_dataset(root)
         except compact.CompactError as e:
-            raise StageError(f"--compact: {e}") from e
+            raise DatasetFailed(f"--compact: {e}") from e
         compact.restamp_sidecars(root)
         ds["compact"] = c
         ds["bytes_linked"] = max(ds["bytes_linked"] - c["bytes_before"], 0)
@@ -316,6 +337,17 @@ def _finish_dataset(root: Path, report: dict, ds: dict, cfg: FilterConfig, qdir:
     elif cfg.compact:
         ds["note"] = "--compact applies to cut mode only (weights mode keeps the whole source)"
     card.write_card(root, report, ds, card.quality_provenance(qdir))
+
+
+class DatasetFailed(Exception):
+    """One output dataset could not be written (a step after the cut: ``--compact``)."""
+
+
+def _dataset_error(p: Prepared, e: BaseException) -> str:
+    """The one-line reason of a dataset left out: names the dataset and, for a cut error, its source root."""
+    if isinstance(e, cut.CutError):
+        return f"dataset {p.name!r} ({p.src.root}): {e}"
+    return f"dataset {p.name!r}: {e}"
 
 
 def _chunk_totals(datasets: dict) -> dict:

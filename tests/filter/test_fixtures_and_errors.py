@@ -10,9 +10,11 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
+import jsonschema
 import pytest
 from click.testing import CliRunner
 
+from curate.recipe import schema
 from curate.stages.filter import FilterConfig, QualityMismatch, run_filter
 from curate.stage import StageError
 from tests.filter.helpers import file_episodes, lerobot_episodes, setup
@@ -179,6 +181,48 @@ def test_failure_while_writing_leaves_nothing(fx, tmp_path):
     with pytest.raises(StageError, match="file-002.mp4 does not exist"):
         run_filter(q, tmp_path / "out", FilterConfig(top=1.0))
     _assert_nothing_left(tmp_path / "out")
+
+
+def test_a_dataset_that_cannot_be_written_is_left_out_and_the_rest_go_on(fx, tmp_path):
+    """Two datasets, one with a video file gone: the other is written whole, the broken one is a row
+    of errors.parquet (dataset, class, reason naming the file), exit 3 with one line each; the rerun
+    after the file is back redoes the partial output and ends clean."""
+    from curate.cli import main
+
+    base, v30, vf = fx
+    broken = tmp_path / "broken"
+    shutil.copytree(v30["root"], broken)
+    gone = Path("videos") / "observation.images.wrist" / "chunk-000" / "file-002.mp4"
+    os.remove(broken / gone)
+    rels = [e["path"] for e in vf["episodes"]]
+    parts = [("multi", "lerobot", str(broken), *lerobot_episodes("multi", str(broken))),
+             ("clips", "videofolder", vf["root"], *file_episodes("clips", "videofolder", vf["root"], rels,
+                                                                  [e["task"] for e in vf["episodes"]]))]
+    q = setup(tmp_path, parts)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["filter", str(q), "--out", str(out), "--top", "1.0"])
+    assert r.exit_code == 3, r.output
+    assert "filter: error: dataset 'multi' (" in r.output and "file-002.mp4 does not exist" in r.output
+    assert "1 of 2 datasets could not be written" in r.output
+    err = pq.read_table(out / "errors.parquet").to_pylist()
+    assert [(e["unit_id"], e["stage"], e["error_class"], e["item"]) for e in err] == \
+        [("multi", "filter", "CutError", str(broken))]
+    assert "file-002.mp4" in err[0]["message"]
+    assert not (out / "multi").exists() and (out / "clips" / "meta" / "info.json").is_file()
+    rep = json.loads((out / "filter_report.json").read_text())
+    assert list(rep["datasets"]) == ["clips"] and [e["dataset"] for e in rep["errors"]] == ["multi"]
+    jsonschema.validate(rep, schema("filter_report.schema.json"))
+    assert set(pq.read_table(out / "dropped.parquet").column("dataset").to_pylist()) <= {"clips"}
+    assert json.loads((out / "_manifest.json").read_text())["status"] == "partial"
+    # the rerun retries the dataset left out
+    shutil.copy(Path(v30["root"]) / gone, broken / gone)
+    r = CliRunner().invoke(main, ["filter", str(q), "--out", str(out), "--top", "1.0"])
+    assert r.exit_code == 0, r.output
+    assert (out / "multi" / "meta" / "info.json").is_file() and (out / "clips" / "meta" / "info.json").is_file()
+    assert pq.read_table(out / "errors.parquet").num_rows == 0
+    assert json.loads((out / "_manifest.json").read_text())["status"] == "done"
+    r = CliRunner().invoke(main, ["filter", str(q), "--out", str(out), "--top", "1.0"])
+    assert r.exit_code == 0 and "[already done]" in r.output
 
 
 def test_cli(fx, tmp_path):
