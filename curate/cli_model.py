@@ -126,8 +126,13 @@ def _pretrain_options(which: str):
 def _pretrain_recipe(recipe, out, steps, overrides, which):
     if recipe is None:
         raise RecipeError(f"pretrain {which} needs a recipe file")
+    # why local: stages load numpy; imported when run (`curate --help` stays light)
+    from .stages.pretrain_run import local_output
+
     extra = typed_overrides({f"pretrain.{which}.steps": steps})
-    return load_recipe(recipe, list(overrides) + extra, out=out)
+    r = load_recipe(recipe, list(overrides) + extra, out=out)
+    local_output(r, f"pretrain {which}")  # before Ray starts or anything is read
+    return r
 
 
 @command("vae", group=pretrain_group)
@@ -190,10 +195,12 @@ def fit_cmd(g: Globals, recipe, out, overrides):
     """
     # why local: loads torch: the model extra, which requires checks first
     from .stages.fit import run_fit
+    from .stages.pretrain_run import local_output
 
     if recipe is None:
         raise RecipeError("fit needs a recipe file")
     r = load_recipe(recipe, list(overrides), out=out)
+    local_output(r, "fit")  # before Ray starts
     start_ray(g)
     echo = (lambda s: None) if g.verbosity < 0 else (lambda s: click.echo(s, err=True))
     steps = run_fit(r, run_options(g), echo=echo, overwrite=g.overwrite)

@@ -25,6 +25,7 @@ from .. import atomic
 from ..stage import StageError, run_stage
 from .encode import EncodeStage, encode_out_dir
 from .ingest import IngestStage, ingest_out_dir
+from .pretrain_run import local_output
 from .pretrain import (pretrain_encode_dir, pretrain_encode_recipe, pretrain_root, run_pretrain_vae, run_pretrain_video,
                        vae_config_of, video_config_of)
 from .train import run_train, train_config, train_config_hash, train_out_dir
@@ -55,7 +56,7 @@ def _train_done(r: dict) -> bool:
 def run_fit(recipe: dict, opts, echo: Callable[[str], None] = print, overwrite: bool = False) -> dict:
     """Run (or resume) every step; returns {step: {status, seconds, ...}}. Raises StageError
     when a stage leaves failed units (its report is in the summary) or a step cannot run."""
-    out = Path(recipe["output"])
+    out = local_output(recipe, "fit")
     out.mkdir(parents=True, exist_ok=True)
     quiet = bool(getattr(opts, "quiet", False))
     vr = value_recipe(recipe)

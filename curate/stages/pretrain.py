@@ -164,6 +164,8 @@ def vae_clips(frames: list[np.ndarray], rng: np.random.Generator, batch: int, n:
 
 def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     import torch
+
+    R.local_output(recipe, "pretrain vae")
     from safetensors.torch import save_file
 
     c = vae_config_of(recipe)
@@ -254,6 +256,8 @@ def wan_config_json(dcfg) -> dict:
 
 def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     import torch
+
+    R.local_output(recipe, "pretrain video")
 
     c = video_config_of(recipe)
     seed = int(setting(recipe, "seed"))

@@ -22,6 +22,7 @@ from typing import Callable
 from .. import atomic, outputs
 from ..manifest import config_digest
 from ..stage import StageError
+from ..storage import is_remote
 from .train import _maybe_self_kill
 from .train_config import set_lr
 from .train_io import (_optimizer_state, _optimizer_tensors, _truncate_log, load_latest, log_step, read_log,
@@ -35,6 +36,15 @@ config_hash = config_digest  # the one config hash (curate.manifest)
 
 def step_seed(seed: int, step: int, salt: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{salt}:{seed}:{step}".encode()).digest()[:7], "big")
+
+
+def local_output(recipe: dict, command: str) -> Path:
+    """The recipe's ``output`` as a local folder; an object-store output is refused in one line (the
+    pretraining runs and ``curate fit`` write local folders only)."""
+    if is_remote(recipe.get("output")):
+        raise StageError(f"curate {command} writes a local output folder, not {recipe['output']}: set output to a "
+                         "local or shared-file-system path (ingest, train and score take an s3:// output)")
+    return Path(recipe["output"])
 
 
 def claim_run(out: Path, chash: str, overwrite: bool, what: str, guarded=()):

@@ -58,11 +58,13 @@ from ..stage import StageError
 from ..ledger import write_errors
 from . import fsdp
 from .ema import WeightEMA
-from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, _encode_dirs, build_model_config,  # noqa: F401
+from .train_config import (MODEL_DEFAULTS, TRAIN_DEFAULTS, TRAIN_OUTPUTS, _encode_dirs, build_model_config,  # noqa: F401
                            lr_at, model_config, seed_step, set_lr, train_config, train_config_hash, train_out_dir)
 from .train_data import ShardStream, collate, readable_shards  # noqa: F401
 from .train_io import (_copy_encoders, _optimizer_state, _optimizer_tensors, _truncate_log, load_latest,  # noqa: F401
                        log_step, read_log, save_checkpoint, write_csv_and_plot)
+from .train_cnn import run_cnn_training
+from .train_remote import remote_run, run_remote_training
 from .train_launch import _fit_ray, _ray_loop  # noqa: F401
 from .train_validation import _annotations, _ingest_dir, run_validation, validate, validation_episodes  # noqa: F401
 from ..storage import local_copy
@@ -79,8 +81,6 @@ def _maybe_self_kill(step: int) -> None:
 
 
 # what `curate train` writes in its folder (--overwrite deletes only the files of these its manifest lists)
-TRAIN_OUTPUTS = ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", "loss.png", "val.jsonl", "encoders",
-                 "_ray")
 
 
 def _claim_output(recipe: dict, out: Path, overwrite: bool):
@@ -90,17 +90,19 @@ def _claim_output(recipe: dict, out: Path, overwrite: bool):
 
 
 def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, rank: int = 0, world: int = 1,
-                 out_dir: Path | None = None) -> dict:
+                 out_dir: Path | None = None, on_checkpoint=None) -> dict:
     """The training loop (single process, or one rank of a Ray Train group). Returns a summary.
-    A single process claims its output folder; in a Ray Train group the driver (:func:`run_train`) does."""
+    A single process claims its output folder; in a Ray Train group the driver (:func:`run_train`) does.
+    ``on_checkpoint()``: called after each checkpoint is saved (an object-store run publishes it)."""
     if world > 1:
         return _run_training(recipe, quiet, rank, world, out_dir, None)
     out = Path(out_dir) if out_dir else train_out_dir(recipe)
     with _claim_output(recipe, out, overwrite) as claim:
-        return _run_training(recipe, quiet, rank, world, out, claim)
+        return _run_training(recipe, quiet, rank, world, out, claim, on_checkpoint)
 
 
-def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Path | None, claim) -> dict:
+def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Path | None, claim,
+                  on_checkpoint=None) -> dict:
     import torch
 
     # why local: these load torch (models, shards, textstore); importing the module stays torch-free
@@ -287,6 +289,8 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
                     if ema is not None:
                         state["ema_updates"] = ema.updates
                     save_checkpoint(out, model, osd, state, int(t_cfg["keep_checkpoints"]), meta, msd, ema_sd)
+                    if on_checkpoint is not None:
+                        on_checkpoint()
                 if rank == 0 and do_val:
                     validate(recipe, unsharded(with_ema(msd, ema_sd)), out, step)
                 del msd, osd, ema_sd
@@ -322,10 +326,9 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
 
 def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     """Entry point of ``curate train``: one process, or ``train.workers`` Ray Train workers."""
+    if remote_run(recipe):  # an s3://… output or encode folder
+        return run_remote_training(recipe, run_training, overwrite=overwrite, quiet=quiet)
     if model_config(recipe)["preset"] == "cnn-baseline":  # the no-world-model reference: its own loop
-        # why local: a true cycle — train_cnn imports TRAIN_OUTPUTS from this module
-        from .train_cnn import run_cnn_training
-
         return run_cnn_training(recipe, overwrite=overwrite, quiet=quiet)
     t = train_config(recipe)
     out = train_out_dir(recipe)

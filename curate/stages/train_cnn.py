@@ -39,8 +39,7 @@ from ..stage import StageError
 from ..value.augment import choose_pattern
 from .ema import WeightEMA
 from .encode import encode_config, encoder_config, episode_progress, read_progress_labels
-from .train import TRAIN_OUTPUTS
-from .train_config import model_config, seed_step, set_lr, train_config, train_out_dir
+from .train_config import TRAIN_OUTPUTS, model_config, seed_step, set_lr, train_config, train_out_dir
 from .train_io import _optimizer_state, _optimizer_tensors, _truncate_log, log_step, read_log, write_csv_and_plot
 from .train_validation import _ingest_dir
 

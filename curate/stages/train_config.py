@@ -19,6 +19,11 @@ MODEL_DEFAULTS = {k: section_defaults("model")[k] for k in (
     "tau_sampling", "grad_checkpointing", "attn_impl", "arch")}
 
 
+# what a training folder holds besides the manifest, ledger and errors.parquet (--overwrite clears them)
+TRAIN_OUTPUTS = ("checkpoints", "final", "latest.json", "log.jsonl", "log.csv", "loss.png", "val.jsonl", "encoders",
+                 "_ray")
+
+
 def train_config(recipe: dict) -> dict:
     return {**TRAIN_DEFAULTS, **(recipe.get("train") or {})}
 
@@ -73,13 +78,18 @@ def train_out_dir(recipe: dict) -> Path:
     return Path(recipe["output"]) / "train"
 
 
-def _encode_dirs(recipe: dict) -> list[Path]:
+def encode_uris(recipe: dict) -> list[str]:
     """``train.encode_dir``: one encode folder or a list of them (ingest runs of other corpora,
-    encoded with the same VAE and text encoder); default <output>/encode."""
+    encoded with the same VAE and text encoder); default <output>/encode. Paths or URIs, as given."""
     d = (recipe.get("train") or {}).get("encode_dir")
     if not d:
-        return [Path(recipe["output"]) / "encode"]
-    return [Path(x) for x in ([d] if isinstance(d, (str, Path)) else d)]
+        return [str(recipe["output"]).rstrip("/") + "/encode"]
+    return [str(x) for x in ([d] if isinstance(d, (str, Path)) else d)]
+
+
+def _encode_dirs(recipe: dict) -> list[Path]:
+    """:func:`encode_uris` as local folders."""
+    return [Path(x) for x in encode_uris(recipe)]
 
 
 def train_config_hash(recipe: dict) -> str:
