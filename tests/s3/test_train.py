@@ -79,6 +79,17 @@ def test_train_to_a_bucket_resumes_after_sigkill(encoded, bucket, tmp_path):
     from curate.models.checkpoint import load_wvm
 
     assert sum(p.numel() for p in load_wvm(got_dir / "final").parameters()) > 0
+    # the published checkpoint scores straight from the bucket (with the encoders beside it)
+    import pyarrow.parquet as pq
+
+    from curate.stage import run_stage
+    from curate.stages.score import ScoreStage
+
+    sr = {**yaml.safe_load(rp.read_text()), "score": {"checkpoint": f"{rem}/train/final",
+                                                      "ingest": str(root / "ingest"), "stride": 2}}
+    srep = run_stage(ScoreStage(tmp_path / "quality", sr))
+    assert srep.exit_code == 0, srep.line()
+    assert all(np.isfinite(v) for v in pq.read_table(tmp_path / "quality" / "values.parquet").column("value").to_pylist())
     # a rerun of the finished run is refused only for another configuration; --overwrite deletes listed keys
     r = CliRunner().invoke(main, ["train", str(rp), "--lr", "0.002"])
     assert r.exit_code == 2 and "another configuration" in r.output
