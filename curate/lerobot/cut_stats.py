@@ -85,8 +85,9 @@ def _column_matrix(col: pa.ChunkedArray | pa.Array, shape: list[int], n: int) ->
         col = col.combine_chunks()
     typ = col.type
     if pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ) or pa.types.is_large_list(typ):
-        flat = col.flatten().to_numpy(zero_copy_only=False)
-        return flat.reshape(n, -1)
+        while pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+            col = col.flatten()  # a 2-D feature's rows are lists of lists: down to the scalars
+        return col.to_numpy(zero_copy_only=False).reshape(n, -1)  # [M, prod(shape)]
     return col.to_numpy(zero_copy_only=False).reshape(n, 1)
 
 

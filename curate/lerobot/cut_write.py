@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .cut_common import (DATA_PATH, DEFAULT_COLUMNS, DEFAULT_FEATURES, EPISODE_QUANTILE_BUDGET, NUMERIC, QKEYS,
@@ -48,6 +49,18 @@ class CutResult:
     files_linked: int = 0
     files_copied: int = 0
     phases: dict = field(default_factory=dict)  # seconds per step
+
+
+def _is_list(t: pa.DataType) -> bool:
+    return pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t)
+
+
+def _one_per_row(c: pa.ChunkedArray) -> bool:
+    """Every row of a list column holds exactly one element (and none is null)."""
+    if pa.types.is_fixed_size_list(c.type):
+        return c.type.list_size == 1 and c.null_count == 0
+    return c.null_count == 0 and all(pc.all(pc.equal(pc.list_value_length(ch), 1)).as_py() is not False
+                                     for ch in c.chunks)
 
 
 def write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
@@ -159,6 +172,11 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         want = _arrow_type(ft)
         same = c.type == want or (pa.types.is_fixed_size_list(c.type) and pa.types.is_fixed_size_list(want)
                                    and c.type.list_size == want.list_size and c.type.value_type == want.value_type)
+        if not same and _is_list(c.type) and not _is_list(want) and _one_per_row(c):
+            # a shape-[1] feature stored as 1-element lists (a v2.1 writer's choice): lerobot 0.4.4 reads a
+            # shape-[1] feature as a scalar column and cannot cast lists, so the cut writes scalars
+            c = pa.chunked_array([ch.flatten() for ch in c.chunks], c.type.value_type)
+            same = c.type == want
         if not same:
             try:
                 c = c.cast(want)
@@ -307,7 +325,10 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
             agg.update(global_q[k])
         if k in feats and feats[k]["dtype"].startswith(("int", "uint")) or k in DEFAULT_COLUMNS[1:]:
             agg["min"], agg["max"] = agg["min"].astype(np.int64), agg["max"].astype(np.int64)
-        stats_json[k] = {s: np.asarray(v).tolist() for s, v in agg.items()}
+        shape = list(feats[k]["shape"]) if k in feats and len(feats[k]["shape"]) > 1 else None
+        # a feature above 1-D: its stats in its own shape (as lerobot computes them; count stays [1])
+        stats_json[k] = {s: (np.asarray(v).reshape(shape) if shape and s != "count" else np.asarray(v)).tolist()
+                         for s, v in agg.items()}
     write_stats(root, stats_json)
 
     # ---- info.json

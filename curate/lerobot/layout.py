@@ -33,8 +33,9 @@ def chunk_file(i, chunks_size: int):
 def hf_feature(ft: Mapping[str, Any]) -> dict:
     """The Hugging Face ``datasets`` description of a feature: ``Value`` for shape [1], a
     fixed-length ``List`` for 1-D shapes (as lerobot 0.4.4 writes them); higher shapes nest
-    ``List``s (lerobot writes ``Array2D``…``Array5D`` there; :class:`~.writer.LeRobotV3Writer`
-    refuses them, the cut meets them only in v2.1 sources)."""
+    ``List``s (lerobot writes ``Array2D``…``Array5D`` there and casts the nested fixed-size lists to
+    them on load: tests/filter/test_fixtures_and_errors.py reads a cut 2-D feature back through
+    LeRobotDataset; :class:`~.writer.LeRobotV3Writer` refuses them, the cut meets them in v2.1 sources)."""
     shape = list(ft["shape"])
     if shape == [1]:
         return {"dtype": ft["dtype"], "_type": "Value"}

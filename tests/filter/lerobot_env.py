@@ -41,7 +41,7 @@ for job in json.load(open(spec_path)):
         item = ds[p["index"]]
         r = {"index": int(item["index"]), "episode_index": int(item["episode_index"]),
              "frame_index": int(item["frame_index"]), "timestamp": float(item["timestamp"]), "task": item["task"],
-             "diff": {}, "frame": {}}
+             "diff": {}, "frame": {}, "features": {k: item[k].tolist() for k in p.get("features", [])}}
         for key, (src, ts) in p["videos"].items():
             ref = decode_video_frames(src, [ts], ds.tolerance_s, ds.video_backend).squeeze(0)
             got = item[key]
@@ -54,7 +54,8 @@ json.dump(out, open(out_path, "w"))
 
 
 def lerobot_probe(jobs: list[dict], timeout: int = 300) -> dict:
-    """jobs: [{"root": path, "probes": [{"index": i, "videos": {key: [src_path, src_timestamp]}}]}] —
+    """jobs: [{"root": path, "probes": [{"index": i, "videos": {key: [src_path, src_timestamp]},
+    "features": [key, ...]}]}] (``features``: per-frame columns returned as lists) —
     one subprocess for all (lerobot's import costs ~10-20 s). Returns {root: result}."""
     py = lerobot_python()
     if py is None:

@@ -284,3 +284,37 @@ def test_egodex_source_keeps_transforms_as_per_frame_data(tmp_path):
         a = round(e["videos/observation.images.main/from_timestamp"] * 30)
         # the fixture's transforms carry the frame number in [0, 3] (+ joint offset 1 for the hip)
         np.testing.assert_allclose(hip[g:g + n, 3], np.arange(a, a + n) + 1)
+
+
+def test_a_2d_feature_of_a_v21_source_reads_back_through_lerobot(tmp_path):
+    """A v2.1 source with a per-frame float32[2, 3] feature: the cut writes it (nested fixed-size lists,
+    info.json shape [2, 3]) and the real LeRobotDataset returns each output frame's 2×3 value of the
+    source frame its lineage names (lerobot describes it as Array2D and casts on load); stats.json holds
+    its stats in its shape; a shape-[1] column stored as 1-element lists comes out as scalars (lerobot
+    reads shape [1] as a scalar and cannot cast lists: the whole dataset failed to load before)."""
+    from tests.filter.lerobot_env import lerobot_probe
+    from tests.fixtures import write_lerobot_v21
+    from tests.fixtures.datasets import tactile_value
+
+    src = write_lerobot_v21(tmp_path / "v21", n_episodes=3, fps=10, lengths=[24, 30, 20], codec="h264",
+                            tactile=True)
+    q = setup(tmp_path, [("tac", "lerobot", src["root"], *lerobot_episodes("tac", src["root"]))])
+    run_filter(q, tmp_path / "out", FilterConfig(top=0.6, min_run=2))
+    root = tmp_path / "out" / "tac"
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["observation.tactile"]["shape"] == [2, 3]
+    st = json.loads((root / "meta" / "stats.json").read_text())["observation.tactile"]
+    n_out = pl.read_parquet(root / "meta" / "curate_lineage.parquet").height
+    assert np.array(st["mean"]).shape == (2, 3) and st["count"] == [n_out]
+    assert np.array(st["max"])[0, 2] == 0.5 and np.array(st["min"])[1, 1] == 2.0
+    # the fixture's shape-[1] RoboCOIN column (1-element lists in the source) is written as scalars
+    assert pq.read_schema(root / "data" / "chunk-000" / "file-000.parquet").field("scene_annotation").type == "int32"
+    lin = pl.read_parquet(root / "meta" / "curate_lineage.parquet")
+    rows = [lin.row(int(i), named=True) for i in np.linspace(0, lin.height - 1, 5).astype(int)]
+    res = lerobot_probe([{"root": str(root), "probes": [{"index": r["index"], "videos": {},
+                                                         "features": ["observation.tactile"]} for r in rows]}])
+    got = res[str(root)]["items"]
+    assert [g["index"] for g in got] == [r["index"] for r in rows]
+    for g, r in zip(got, rows):
+        np.testing.assert_array_equal(np.array(g["features"]["observation.tactile"], np.float32),
+                                      tactile_value(r["source_episode_index"], r["source_frame_index"]))
