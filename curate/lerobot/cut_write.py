@@ -59,7 +59,7 @@ def _one_per_row(c: pa.ChunkedArray) -> bool:
     """Every row of a list column holds exactly one element (and none is null)."""
     if pa.types.is_fixed_size_list(c.type):
         return c.type.list_size == 1 and c.null_count == 0
-    return c.null_count == 0 and all(pc.all(pc.equal(pc.list_value_length(ch), 1)).as_py() is not False
+    return c.null_count == 0 and all(pc.all(pc.equal(pc.list_value_length(ch), 1)).as_py() in (True, None)
                                      for ch in c.chunks)
 
 

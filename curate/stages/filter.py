@@ -29,7 +29,9 @@ episodes, video entries point into the hard-linked source files, no re-encoding;
 other layouts — written), each with the sidecars below keyed by that dataset's global
 ``index``; ``DIR/filter_report.json`` (``schemas/filter_report.schema.json``);
 ``DIR/dropped.parquet`` (one row per dropped run and why: :mod:`.filter_dropped`,
-``schemas/dropped.schema.json``); ``DIR/_manifest.json`` (:mod:`curate.manifest`).
+``schemas/dropped.schema.json``); ``DIR/errors.parquet`` (the stages' schema: one row per output dataset that
+could not be written — left out whole while the others are written; the manifest then says ``partial``, the
+command exits 3 and a rerun redoes the output); ``DIR/_manifest.json`` (:mod:`curate.manifest`).
 
 Sidecars (per output dataset, keyed by ITS global ``index``; :mod:`curate.lerobot.sidecars`)
 ------------------------------------------------------------------------------------------

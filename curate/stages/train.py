@@ -80,9 +80,6 @@ def _maybe_self_kill(step: int) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-# what `curate train` writes in its folder (--overwrite deletes only the files of these its manifest lists)
-
-
 def _claim_output(recipe: dict, out: Path, overwrite: bool):
     """Check, lock and claim the training folder (:func:`curate.outputs.open_output`)."""
     return outputs.open_output(out, "train", guarded=[("encode folder", e) for e in _encode_dirs(recipe)],
