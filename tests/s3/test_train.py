@@ -18,18 +18,10 @@ from click.testing import CliRunner
 
 from curate.cli import main
 from curate.stages.train import read_log, run_train, run_training
-from tests.encode._data import encode_tiny, make_tiny_ingest
 from tests.s3.conftest import download_tree, upload_tree
+from tests.train.test_train import encoded  # noqa: F401  (the tiny encoded run, a module fixture)
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def encoded(tmp_path_factory, ray_local):
-    root = make_tiny_ingest(tmp_path_factory.mktemp("train"))
-    r, rep = encode_tiny(root)
-    assert rep.exit_code == 0
-    return root, r
 
 
 def _recipe(encoded, out: str, **train) -> dict:
