@@ -192,9 +192,9 @@ def snapshot(stage) -> dict[str, tuple[int, int]]:
 
 
 def publish_changed(stage, before: dict[str, tuple[int, int]]) -> list[str]:
-    """The files the driver's finalize wrote or changed (not the manifest: it goes last)."""
+    """The files the driver wrote or changed since ``before`` (not the manifest: it goes last; nor a lock)."""
     now = snapshot(stage)
-    rels = [r for r, st in sorted(now.items()) if before.get(r) != st and r != MANIFEST
+    rels = [r for r, st in sorted(now.items()) if before.get(r) != st and r not in (MANIFEST, LOCK)
             and not is_temp_key(r)]
     publish_files(stage, *rels)
     return rels

@@ -11,6 +11,7 @@ from .cli import (Globals, PathOrURI, _run, command, finish, load_recipe, main, 
                   schema_option, set_option, start_ray, typed_overrides)
 from .recipe import RecipeError, setting
 from .stage import EXIT_PARTIAL, check_output
+from .storage import is_remote
 
 
 
@@ -43,11 +44,12 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
     if int(setting(r, "train.workers")) > 1:
         start_ray(g)
     summary = run_train(r, overwrite=g.overwrite, quiet=g.verbosity < 0)
+    where = f"{str(r['output']).rstrip('/')}/train" if is_remote(r["output"]) else train_out_dir(r)  # s3://… kept whole
     click.echo(f"train: {summary.get('steps')} steps, final loss {summary.get('final_loss')}, "
-               f"curves {train_out_dir(r) / 'log.jsonl'}, plot {summary.get('plot')}", err=True)
+               f"curves {where}/log.jsonl, plot {summary.get('plot')}", err=True)
     if summary.get("shards_skipped"):
-        click.echo(f"train: {summary['shards_skipped']} unreadable shard(s) left out: see "
-                   f"{train_out_dir(r) / 'errors.parquet'}", err=True)
+        click.echo(f"train: {summary['shards_skipped']} unreadable shard(s) left out: see {where}/errors.parquet",
+                   err=True)
         sys.exit(EXIT_PARTIAL)
 
 

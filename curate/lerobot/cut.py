@@ -43,7 +43,7 @@ from .cut_merge import link_tree, merge_sources  # noqa: F401
 from .cut_sources import (CutSource, SourceEscape, VideoKey, _chunk_file, _data_features, _fps_int,  # noqa: F401
                           _open_v21, _open_v30, _read_json, _task_names, _video_stats_from_table, link_or_copy,
                           open_lerobot, probe_video_file, source_file, take_rows, video_source)
-from .cut_stats import (_closed_form_stats, _column_matrix, _decode_video_stats, _global_quantiles,  # noqa: F401
+from .cut_stats import (_closed_form_stats, _decode_video_stats, _global_quantiles,  # noqa: F401
                         _segment_stats, aggregate, fill_non_finite)
 from .cut_write import (_ARROW, CutResult, _arrow_type, _hf_feature, _list_array, _write_cut,  # noqa: F401
                         strict_stats_json, write_cut, write_sidecars)

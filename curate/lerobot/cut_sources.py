@@ -18,7 +18,7 @@ from ..paths import safe_join
 from ..video import probe_video
 from . import meta
 from .cut_common import DEFAULT_COLUMNS, QKEYS, STAT_KEYS, CutError
-from .layout import chunk_file as _chunk_file
+from .layout import chunk_file as _chunk_file, is_list_type
 from .meta_writer import link_or_copy, video_feature  # noqa: F401  (link_or_copy: re-exported)
 
 
@@ -116,7 +116,7 @@ def _video_stats_from_table(t: pa.Table, key: str) -> dict[str, np.ndarray] | No
     for s, c in cols.items():
         if c in t.column_names and s != "count":
             a = t.column(c).combine_chunks()
-            while pa.types.is_list(a.type) or pa.types.is_large_list(a.type) or pa.types.is_fixed_size_list(a.type):
+            while is_list_type(a.type):
                 a = a.flatten()
             v = np.asarray(a.to_numpy(zero_copy_only=False), np.float64)
             if v.size != t.num_rows * 3:

@@ -4,7 +4,6 @@ Split out of :mod:`.cut`, which re-exports it."""
 from __future__ import annotations
 
 import numpy as np
-import pyarrow as pa
 
 from .cut_common import GLOBAL_QUANTILE_ROWS, QKEYS, QUANTILE_ROWS, QUANTILES, VIDEO_STAT_FRAMES, CutError, expand_segments
 from .stats import aggregate, fill_non_finite, image_stats  # noqa: F401  (aggregate: re-exported)
@@ -78,17 +77,6 @@ def _closed_form_stats(lengths: np.ndarray, offset: np.ndarray, scale: float) ->
     out = {k: v[:, None] for k, v in out.items()}
     out["count"] = lengths.astype(np.int64)[:, None]
     return out
-
-
-def _column_matrix(col: pa.ChunkedArray | pa.Array, shape: list[int], n: int) -> np.ndarray:
-    if isinstance(col, pa.ChunkedArray):
-        col = col.combine_chunks()
-    typ = col.type
-    if pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ) or pa.types.is_large_list(typ):
-        while pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
-            col = col.flatten()  # a 2-D feature's rows are lists of lists: down to the scalars
-        return col.to_numpy(zero_copy_only=False).reshape(n, -1)  # [M, prod(shape)]
-    return col.to_numpy(zero_copy_only=False).reshape(n, 1)
 
 
 def _decode_video_stats(path: str, from_ts: np.ndarray, lengths: np.ndarray, fps: int) -> dict[str, np.ndarray]:

@@ -19,8 +19,8 @@ import pyarrow.parquet as pq
 from .cut_common import (DATA_PATH, DEFAULT_COLUMNS, DEFAULT_FEATURES, EPISODE_QUANTILE_BUDGET, NUMERIC, QKEYS,
                          QUANTILE_ROWS, VIDEO_PATH, CutError, expand_segments)
 from .cut_sources import CutSource
-from .cut_stats import _closed_form_stats, _column_matrix, _decode_video_stats, _global_quantiles, _segment_stats
-from .layout import ARROW as _ARROW, arrow_type, chunk_file as _chunk_file, hf_feature as _hf_feature  # noqa: F401
+from .cut_stats import _closed_form_stats, _decode_video_stats, _global_quantiles, _segment_stats
+from .layout import ARROW as _ARROW, arrow_type, chunk_file as _chunk_file, hf_feature as _hf_feature, is_list_type, row_matrix  # noqa: F401
 from .meta_writer import (_list_array, hf_metadata, link_or_copy, write_episodes, write_info,  # noqa: F401
                           write_stats, write_tasks)
 from .sidecars import write_sidecars  # stamped with the finished dataset's identity
@@ -49,10 +49,6 @@ class CutResult:
     files_linked: int = 0
     files_copied: int = 0
     phases: dict = field(default_factory=dict)  # seconds per step
-
-
-def _is_list(t: pa.DataType) -> bool:
-    return pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t)
 
 
 def _one_per_row(c: pa.ChunkedArray) -> bool:
@@ -172,7 +168,7 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
         want = _arrow_type(ft)
         same = c.type == want or (pa.types.is_fixed_size_list(c.type) and pa.types.is_fixed_size_list(want)
                                    and c.type.list_size == want.list_size and c.type.value_type == want.value_type)
-        if not same and _is_list(c.type) and not _is_list(want) and _one_per_row(c):
+        if not same and is_list_type(c.type) and not is_list_type(want) and _one_per_row(c):
             # a shape-[1] feature stored as 1-element lists (a v2.1 writer's choice): lerobot 0.4.4 reads a
             # shape-[1] feature as a scalar column and cannot cast lists, so the cut writes scalars
             c = pa.chunked_array([ch.flatten() for ch in c.chunks], c.type.value_type)
@@ -292,7 +288,7 @@ def _write_cut(root: str | os.PathLike, src: CutSource, seg_ep: np.ndarray, seg_
     global_q: dict[str, dict] = {}
     for k in numeric:
         ft = feats[k]
-        x = _column_matrix(table.column(k), ft["shape"], M)
+        x = row_matrix(table.column(k))  # [M, prod(shape)]
         if x.dtype == np.bool_:
             x = x.astype(np.float64)
         stats_per[k] = _segment_stats(x, ep_from, lengths, row_seg, quantiles=ep_quantiles)

@@ -45,6 +45,21 @@ def hf_feature(ft: Mapping[str, Any]) -> dict:
     return inner
 
 
+def is_list_type(t: pa.DataType) -> bool:
+    """A list, large list or fixed-size list Arrow type (a per-frame vector / matrix column)."""
+    return pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+
+
+def row_matrix(col: pa.ChunkedArray | pa.Array):
+    """The rows of a column as a numpy matrix [rows, values per row]: nested lists (a feature of any
+    shape) flattened down to the scalars."""
+    a = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    n = len(a)
+    while is_list_type(a.type):
+        a = a.flatten()
+    return a.to_numpy(zero_copy_only=False).reshape(n, -1)
+
+
 def arrow_type(ft: Mapping[str, Any], fallback: pa.DataType | None = None) -> pa.DataType:
     """Arrow type of a feature's column: the scalar type, nested in fixed-size lists per
     dimension. An unknown dtype is a KeyError, or ``fallback`` when given."""

@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..lerobot import cut, sidecars
+from ..lerobot.layout import row_matrix
 from ..paths import files_inside, safe_join
 from ..sources.errors import PathEscapes
 from ..stage import StageError
@@ -231,11 +232,7 @@ def _check_source(root: Path, lin: pa.Table, sources: dict[str, str], info: dict
 
 
 def _matrix(col) -> np.ndarray:
-    a = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    n = len(a)
-    while pa.types.is_list(a.type) or pa.types.is_fixed_size_list(a.type) or pa.types.is_large_list(a.type):
-        a = a.flatten()
-    return np.asarray(a.to_numpy(zero_copy_only=False), np.float64).reshape(n, -1)
+    return np.asarray(row_matrix(col), np.float64)
 
 
 def dataset_roots(path: str | os.PathLike) -> list[Path]:

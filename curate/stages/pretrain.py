@@ -164,9 +164,9 @@ def vae_clips(frames: list[np.ndarray], rng: np.random.Generator, batch: int, n:
 
 def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     import torch
+    from safetensors.torch import save_file
 
     R.local_output(recipe, "pretrain vae")
-    from safetensors.torch import save_file
 
     c = vae_config_of(recipe)
     seed = int(setting(recipe, "seed"))

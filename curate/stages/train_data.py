@@ -18,12 +18,11 @@ def readable_shards(encode_dirs: list[Path]) -> tuple[list[Path], int, list[Erro
     missing, not a readable tar, or holds fewer samples than its index lists is left out with an
     error row (file and reason) instead of stopping the run mid-epoch; reading the tar headers
     costs a fraction of one epoch."""
-    from ..shards import read_index  # why local: shards loads torch
+    from ..shards import read_index, shard_paths  # why local: shards loads torch
 
     good, n, errors = [], 0, []
     for d in encode_dirs:
-        for s in read_index(d):
-            p = Path(d) / "shards" / s["shard"]
+        for s, p in zip(read_index(d), shard_paths(d)):
             try:
                 with tarfile.open(p) as tf:
                     got = sum(1 for m in tf.getmembers() if m.name.endswith(".json"))

@@ -22,14 +22,13 @@ import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-from ..bucket import open_remote_output, scratch_for
+from ..bucket import open_remote_output, publish_changed, scratch_for, snapshot
 from ..stage import StageError
-from ..storage import LOCK, MANIFEST, _fs, is_remote, is_temp_key, local_copy, publish, remove
+from ..storage import LOCK, MANIFEST, _fs, is_remote, local_copy, publish, remove
 from .train_config import TRAIN_OUTPUTS, encode_uris, model_config, train_config, train_config_hash
 
 log = logging.getLogger(__name__)
 
-LAST = ("latest.json", MANIFEST)  # after the files they point at
 
 
 def remote_run(recipe: dict) -> bool:
@@ -61,52 +60,48 @@ def run_remote_training(recipe: dict, run_training, *, overwrite: bool = False, 
                             guarded_paths=lambda: [("encode folder", u) for u in uris])
     with open_remote_output(stage, overwrite=overwrite, config_hash=train_config_hash(local),
                             owned=TRAIN_OUTPUTS) as claim:
-        pub = Publisher(uri, scratch, claim.prior_files)
+        pub = Publisher(stage, claim.prior_files)
         pub.fetch()
         summary = run_training(local, quiet=quiet, out_dir=scratch, on_checkpoint=pub.sync)
-        pub.sync(final=True)
+        pub.sync()
+    if summary.get("plot"):  # the scratch folder is gone: name the published plot
+        summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
     return summary
 
 
 class Publisher:
-    """Mirrors the local training folder ``root`` to ``uri``: changed files up, the pointer files and the
-    manifest after them, keys of files gone locally (pruned checkpoints) deleted — only keys this run
-    or the earlier one listed."""
+    """Mirrors the local training folder (``stage.out_dir``) to the bucket (``stage.remote_out``): changed
+    files up (:func:`curate.bucket.publish_changed`, in path order, so a checkpoint's files go before the
+    ``latest.json`` that names it), keys of files gone locally (pruned checkpoints) deleted — only keys this
+    run or the earlier one listed — and the manifest last, listing what the bucket holds."""
 
-    def __init__(self, uri: str, root: Path, prior: list[str]):
-        self.uri, self.root = uri, Path(root)
+    def __init__(self, stage, prior: list[str]):
+        self.stage = stage
         self.ours = set(prior)  # keys the bucket's manifest lists (ours to replace or delete)
         self.sent: dict[str, tuple[int, int]] = {}
 
     def fetch(self) -> None:
         """The earlier run's files (what the manifest listed) into the scratch folder."""
-        fs, p = _fs(self.uri)
+        fs, p = _fs(self.stage.remote_out)
         for rel in sorted(self.ours - {LOCK}):
-            dest = self.root / rel
+            dest = Path(self.stage.out_dir) / rel
             dest.parent.mkdir(parents=True, exist_ok=True)
             fs.get_file(f"{p}/{rel}", str(dest))
-            st = dest.stat()
-            self.sent[rel] = (st.st_size, st.st_mtime_ns)
+        self.sent = snapshot(self.stage)
         if self.ours - {MANIFEST}:
-            log.info("%s: %d files of an earlier run fetched to resume from", self.uri, len(self.ours) - 1)
+            log.info("%s: %d files of an earlier run fetched to resume from", self.stage.remote_out, len(self.ours) - 1)
 
-    def sync(self, final: bool = False) -> None:
-        now = {p.relative_to(self.root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
-               for p in self.root.rglob("*") if p.is_file() and not is_temp_key(p.name) and p.name != LOCK}
-        changed = [r for r in sorted(now) if self.sent.get(r) != now[r] and r not in LAST]
-        for r in changed + [r for r in LAST[:-1] if r in now and self.sent.get(r) != now[r]]:
-            publish(self.root / r, f"{self.uri}/{r}")
-            self.sent[r] = now[r]
-            self.ours.add(r)
-        gone = sorted(r for r in self.ours - set(now) if r != MANIFEST)
-        remove(self.uri, gone)
+    def sync(self) -> None:
+        self.ours |= set(publish_changed(self.stage, self.sent))
+        self.sent = snapshot(self.stage)
+        gone = sorted(r for r in self.ours - set(self.sent) if r != MANIFEST)
+        remove(self.stage.remote_out, gone)
         self.ours -= set(gone)
-        m = json.loads((self.root / MANIFEST).read_text())
-        if not final or not isinstance(m.get("files"), list):
-            m["files"] = sorted(self.ours | {MANIFEST})  # a running manifest lists what the bucket holds
+        m = json.loads((Path(self.stage.out_dir) / MANIFEST).read_text())
+        m["files"] = sorted(self.ours | {MANIFEST})  # what the bucket holds of this run (running or done)
         with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
             json.dump(m, f, indent=2, sort_keys=True)
         try:
-            publish(f.name, f"{self.uri}/{MANIFEST}")
+            publish(f.name, f"{self.stage.remote_out}/{MANIFEST}")
         finally:
             Path(f.name).unlink(missing_ok=True)

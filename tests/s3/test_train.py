@@ -57,7 +57,7 @@ def test_train_to_a_bucket_resumes_after_sigkill(encoded, bucket, tmp_path):
     assert not fs.exists(f"{key}/final")
 
     rep = run_train(yaml.safe_load(rp.read_text()), quiet=True)  # the rerun resumes from the bucket
-    assert rep["steps"] == 8
+    assert rep["steps"] == 8 and rep["plot"] == f"{rem}/train/loss.png"
     got_dir = download_tree(f"{rem}/train", tmp_path / "got")
     got = read_log(got_dir / "log.jsonl")
     assert [x["step"] for x in got] == list(range(1, 9))
