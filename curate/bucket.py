@@ -78,28 +78,47 @@ def inspect_remote(uri: str, stage: str) -> dict | None:
 
 
 class RemoteLock:
-    """``_lock.json`` in the bucket: pid, host, start of the writer; a lock of a gone process on this
-    host is taken over. (An object store has no create-if-absent here: two runs started in the same
-    instant can both win; the ledger keeps their units consistent.)"""
+    """``_lock.json`` in the bucket: pid, host, start of the writer. It is created with a conditional
+    write (``If-None-Match: *``), so of two runs started in the same instant one wins and the other is
+    refused; a lock of a gone process on this host is taken over (checked, deleted, created again
+    conditionally). A filesystem without conditional writes gets check-then-write, and a read-back
+    of the lock catches a server that ignores the condition."""
 
     def __init__(self, uri: str):
         self.uri = f"{uri}/{LOCK}"
         self.me: dict | None = None
 
-    def check(self) -> None:
-        info = read_json(self.uri)
-        if info and _alive(info):
+    def check(self, info: dict | None = None) -> None:
+        info = read_json(self.uri) if info is None else info
+        if info is not None and _alive(info):
             raise OutputRefused(f"{self.uri.rsplit('/', 1)[0]}: being written by another curate run (pid "
                                 f"{info.get('pid')} on {info.get('host')} since {info.get('since')}); wait for it, "
                                 f"or delete {self.uri} if that run is gone")
 
     def __enter__(self) -> "RemoteLock":
-        self.check()
         self.me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
                    "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "nonce": uuid.uuid4().hex}
         fs, p = _fs(self.uri)
-        fs.pipe_file(p, json.dumps(self.me).encode())
-        return self
+        body = json.dumps(self.me).encode()
+        for _ in range(3):
+            try:
+                fs.pipe_file(p, body, mode="create")
+            except FileExistsError:
+                held = read_json(self.uri)
+                self.check(held)  # raises while its holder runs
+                if held is not None:  # a gone holder's lock: delete it; the next conditional create decides
+                    remove(self.uri.rsplit("/", 1)[0], [LOCK])
+                continue
+            except TypeError:  # no conditional writes on this filesystem
+                self.check()
+                fs.pipe_file(p, body)
+            if (read_json(self.uri) or {}).get("nonce") != self.me["nonce"]:
+                self.me = None
+                self.check()
+                raise OutputRefused(f"{self.uri.rsplit('/', 1)[0]}: another curate run took the lock at the same "
+                                    "moment; rerun when it is done")
+            return self
+        raise OutputRefused(f"{self.uri}: could not take the lock (another run keeps taking it); rerun")
 
     def __exit__(self, *exc) -> None:
         cur = read_json(self.uri)

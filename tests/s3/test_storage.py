@@ -6,7 +6,7 @@ import fsspec.core
 import pytest
 
 from curate import storage
-from curate.bucket import preflight_remote
+from curate.bucket import RemoteLock, preflight_remote
 from curate.outputs import OutputRefused
 from tests.s3.conftest import upload_tree
 
@@ -57,6 +57,42 @@ def test_output_ownership_in_a_bucket(bucket):
     with pytest.raises(OutputRefused, match="inside or contains"):
         preflight_remote(f"{bucket}/src/out", "ingest", [("source", f"{bucket}/src")], overwrite=False,
                                  config_hash="b")
+
+
+def test_the_bucket_lock_has_one_winner(bucket):
+    """Eight runs taking one output's lock in the same instant: the conditional create lets exactly
+    one in; the others are refused in one line. A gone holder's lock is taken over."""
+    import json
+    import threading
+
+    uri = f"{bucket}/out"
+    start, won, refused = threading.Barrier(8), [], []
+
+    def take():
+        lock = RemoteLock(uri)
+        start.wait()
+        try:
+            lock.__enter__()
+            won.append(lock)
+        except OutputRefused as e:
+            refused.append(str(e))
+
+    threads = [threading.Thread(target=take) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(won) == 1 and len(refused) == 7, (len(won), refused)
+    assert all("being written by another curate run" in m or "at the same moment" in m for m in refused)
+    assert storage.read_json(f"{uri}/_lock.json")["nonce"] == won[0].me["nonce"]
+    won[0].__exit__(None, None, None)
+    assert storage.read_json(f"{uri}/_lock.json") is None
+    # a lock left by a process that is gone (this host, a pid that does not run) is taken over
+    import socket
+
+    _put(f"{uri}/_lock.json", json.dumps({"pid": 2 ** 22 + 17, "host": socket.gethostname(), "nonce": "x"}).encode())
+    with RemoteLock(uri) as lock:
+        assert storage.read_json(f"{uri}/_lock.json")["nonce"] == lock.me["nonce"]
 
 
 def test_overwrite_deletes_only_listed_keys(tmp_path, bucket, ray_local):
