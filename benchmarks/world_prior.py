@@ -78,6 +78,8 @@ WVM_STEPS = 4000
 VAE_STEPS, VIDEO_STEPS = 1500, 3000
 # value-window density of the WVM columns (--window-stride, --copies): {} = the demo recipe's encode
 ENCODE_OVERRIDES: dict = {}
+# frame size of every recipe (--res; the data must be generated at it: robosuite_data.py --res)
+RES = 64
 
 
 def pretrain_section() -> dict:
@@ -185,7 +187,7 @@ def eval_annotations(data: Path, tasks, out: Path) -> Path:
 def eval_ingest(run: Runner, data: Path, out: Path, tasks) -> Path:
     """The shared evaluation ingest (every task's held-out episodes, frames only)."""
     d = out / f"eval_ingest_{'_'.join(tasks)}"
-    r = {"output": str(d), "seed": 0, "resolution": [64, 64], "sources": [source(data, "eval", t) for t in tasks]}
+    r = {"output": str(d), "seed": 0, "resolution": [RES, RES], "sources": [source(data, "eval", t) for t in tasks]}
     rp = write_recipe(d / "recipe.yaml", r)
     run("ingest", rp, "--no-encode", done=d / "ingest" / "episodes.parquet")
     return d / "ingest"
@@ -202,7 +204,7 @@ def pretrain(run: Runner, data: Path, out: Path, seed: int, k: int, tasks, video
     model = {k_: v for k_, v in model.items() if k_ not in ("vae_path",)}
     srcs = [{**source(data, "pretrain", t), "role": "pretrain"} for t in tasks]
     srcs += [{**source(data, "value", t, k), "role": "pretrain"} for t in tasks]
-    r = {"output": str(d), "seed": seed, "resolution": [64, 64], "sources": srcs, "encode": encode,
+    r = {"output": str(d), "seed": seed, "resolution": [RES, RES], "sources": srcs, "encode": encode,
          "model": {**model, "lam": 1.0}, "train": train, "pretrain": pretrain_section()}
     rp = write_recipe(d / "recipe.yaml", r)
     secs = {"ingest": run("ingest", rp, "--no-encode", done=d / "ingest" / "episodes.parquet")}
@@ -216,7 +218,7 @@ def value_run(run: Runner, col: str, name: str, data: Path, out: Path, seed: int
               eval_ing: Path, ann: Path, held: str | None = None, pre_seed: int | None = None) -> dict:
     d = out / "runs" / col / name
     model, train, encode = column_sections(col, seed if pre_seed is None else pre_seed, out)
-    r = {"output": str(d), "seed": seed, "resolution": [64, 64], "sources": value_sources,
+    r = {"output": str(d), "seed": seed, "resolution": [RES, RES], "sources": value_sources,
          "encode": encode, "model": model, "train": train,
          "score": {"checkpoint": str(d / "train" / "final"), "ingest": str(eval_ing),
                    **({"datasets": [f"eval_{held}"]} if held else {})}}
@@ -351,7 +353,7 @@ def render(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS
+    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS, RES
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("out/robosuite"))
     ap.add_argument("--out", type=Path, default=REPO / "out" / "world_prior")
@@ -371,13 +373,21 @@ def main(argv=None) -> int:
                     help="encode.window_stride of the WVM columns (default: the demo recipe's); names the setting")
     ap.add_argument("--copies", type=int, default=None,
                     help="encode.copies of the WVM columns (augmented passes, encode.shift px); names the setting")
+    ap.add_argument("--res", type=int, default=RES,
+                    help="frame size in px (the data's: robosuite_data.py --res); other than 64 names the setting")
     ap.add_argument("--curate-cli", default=f"{sys.executable} -m curate.cli")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--no-report", action="store_true",
                     help="run and record, no tables (for several harness processes on one --out; a last run "
                          "without it, all steps done, writes results.md)")
     a = ap.parse_args(argv)
-    suffix = ""
+    RES = a.res
+    pools = a.data / "pools.json"
+    if pools.exists():  # robosuite_data.py records the frame size it rendered at
+        data_res = {v["sizes"]["res"] for v in json.loads(pools.read_text()).values()}
+        if data_res != {RES}:
+            ap.error(f"--res {RES} but {pools} was rendered at {sorted(data_res)} px")
+    suffix = f"_r{RES}" if RES != 64 else ""
     if a.window_stride:
         ENCODE_OVERRIDES["window_stride"], suffix = a.window_stride, f"_w{a.window_stride}"
     if a.copies:

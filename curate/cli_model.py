@@ -11,7 +11,7 @@ from .cli import (Globals, PathOrURI, _run, command, finish, load_recipe, main, 
                   schema_option, set_option, start_ray, typed_overrides)
 from .recipe import RecipeError, setting
 from .stage import EXIT_PARTIAL, check_output
-from .storage import is_remote
+from .storage import isfile, join
 
 
 
@@ -44,7 +44,7 @@ def train_cmd(g: Globals, recipe, out, steps, workers, batch_size, lr, overrides
     if int(setting(r, "train.workers")) > 1:
         start_ray(g)
     summary = run_train(r, overwrite=g.overwrite, quiet=g.verbosity < 0)
-    where = f"{str(r['output']).rstrip('/')}/train" if is_remote(r["output"]) else train_out_dir(r)  # s3://… kept whole
+    where = train_out_dir(r)
     click.echo(f"train: {summary.get('steps')} steps, final loss {summary.get('final_loss')}, "
                f"curves {where}/log.jsonl, plot {summary.get('plot')}", err=True)
     if summary.get("shards_skipped"):
@@ -128,13 +128,8 @@ def _pretrain_options(which: str):
 def _pretrain_recipe(recipe, out, steps, overrides, which):
     if recipe is None:
         raise RecipeError(f"pretrain {which} needs a recipe file")
-    # why local: stages load numpy; imported when run (`curate --help` stays light)
-    from .stages.pretrain_run import local_output
-
     extra = typed_overrides({f"pretrain.{which}.steps": steps})
-    r = load_recipe(recipe, list(overrides) + extra, out=out)
-    local_output(r, f"pretrain {which}")  # before Ray starts or anything is read
-    return r
+    return load_recipe(recipe, list(overrides) + extra, out=out)
 
 
 @command("vae", group=pretrain_group)
@@ -172,7 +167,7 @@ def pretrain_video_cmd(g: Globals, recipe, out, steps, overrides):
 
     r = _pretrain_recipe(recipe, out, steps, overrides, "video")
     # the pretrained VAE where `curate pretrain vae` made one (as curate fit does)
-    pr = pretrain_encode_recipe(value_recipe(r) if (pretrain_root(r) / "vae" / "config.json").exists()
+    pr = pretrain_encode_recipe(value_recipe(r) if isfile(join(pretrain_root(r), "vae", "config.json"))
                                 and not r["model"].get("vae_path") else r)
     start_ray(g)
     rep = _run(EncodeStage(pretrain_encode_dir(r), pr, ingest_out_dir(r)), g)
@@ -197,12 +192,10 @@ def fit_cmd(g: Globals, recipe, out, overrides):
     """
     # why local: loads torch: the model extra, which requires checks first
     from .stages.fit import run_fit
-    from .stages.pretrain_run import local_output
 
     if recipe is None:
         raise RecipeError("fit needs a recipe file")
     r = load_recipe(recipe, list(overrides), out=out)
-    local_output(r, "fit")  # before Ray starts
     start_ray(g)
     echo = (lambda s: None) if g.verbosity < 0 else (lambda s: click.echo(s, err=True))
     steps = run_fit(r, run_options(g), echo=echo, overwrite=g.overwrite)

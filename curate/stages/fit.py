@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -25,7 +26,7 @@ from .. import atomic
 from ..stage import StageError, run_stage
 from .encode import EncodeStage, encode_out_dir
 from .ingest import IngestStage, ingest_out_dir
-from .pretrain_run import local_output
+from ..storage import is_remote, isfile, join, publish, read_json
 from .pretrain import (pretrain_encode_dir, pretrain_encode_recipe, pretrain_root, run_pretrain_vae, run_pretrain_video,
                        vae_config_of, video_config_of)
 from .train import run_train, train_config, train_config_hash, train_out_dir
@@ -37,18 +38,17 @@ def value_recipe(recipe: dict) -> dict:
     m = r.setdefault("model", {})
     root = pretrain_root(recipe)
     if vae_config_of(recipe)["enabled"] and not m.get("vae_path"):
-        m["vae_path"] = str(root / "vae")
+        m["vae_path"] = str(join(root, "vae"))
     if video_config_of(recipe)["enabled"] and not m.get("wan_dir"):
-        m["wan_dir"] = str(root / "video")
+        m["wan_dir"] = str(join(root, "video"))
         m["video_init"] = "wan"
     return r
 
 
 def _train_done(r: dict) -> bool:
-    man = train_out_dir(r) / "_manifest.json"
-    if not man.exists() or not (train_out_dir(r) / "final" / "model.safetensors").exists():
+    m = read_json(join(train_out_dir(r), "_manifest.json"))
+    if not m or not isfile(join(train_out_dir(r), "final", "model.safetensors")):
         return False
-    m = json.loads(man.read_text())
     return (m.get("status") == "done" and m.get("config_hash") == train_config_hash(r)
             and (m.get("counts") or {}).get("steps") == int(train_config(r)["steps"]))
 
@@ -56,8 +56,9 @@ def _train_done(r: dict) -> bool:
 def run_fit(recipe: dict, opts, echo: Callable[[str], None] = print, overwrite: bool = False) -> dict:
     """Run (or resume) every step; returns {step: {status, seconds, ...}}. Raises StageError
     when a stage leaves failed units (its report is in the summary) or a step cannot run."""
-    out = local_output(recipe, "fit")
-    out.mkdir(parents=True, exist_ok=True)
+    out = recipe["output"]  # a folder or an s3://… prefix: every step writes under it
+    if not is_remote(out):
+        Path(out).mkdir(parents=True, exist_ok=True)
     quiet = bool(getattr(opts, "quiet", False))
     vr = value_recipe(recipe)
     pre = pretrain_encode_recipe(vr)  # encodes with the pretrained VAE
@@ -111,7 +112,7 @@ def run_fit(recipe: dict, opts, echo: Callable[[str], None] = print, overwrite: 
         return run_train(vr, overwrite=overwrite or "encode" in redone, quiet=quiet)
 
     run("train", True, train)
-    steps["final"] = {"path": str(train_out_dir(vr) / "final")}
+    steps["final"] = {"path": str(join(train_out_dir(vr), "final"))}
     _write(out, steps)
     return steps
 
@@ -130,6 +131,11 @@ def _stale_vae(enc_dir: Path) -> bool:
     return "provenance" in pre and pre.get("weights_sha256") != info.get("weights_sha256")
 
 
-def _write(out: Path, steps: dict) -> None:
-    atomic.write_json(out / "fit.json", {"steps": steps,
-                                         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+def _write(out, steps: dict) -> None:
+    doc = {"steps": steps, "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if not is_remote(out):
+        atomic.write_json(Path(out) / "fit.json", doc)
+        return
+    with tempfile.TemporaryDirectory() as d:
+        atomic.write_json(Path(d) / "fit.json", doc)
+        publish(Path(d) / "fit.json", f"{str(out).rstrip('/')}/fit.json")

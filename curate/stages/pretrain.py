@@ -50,9 +50,11 @@ from ..shards import read_index, shard_paths
 from .. import atomic
 from ..recipe import section_defaults, setting
 from ..stage import StageError
+from ..storage import is_remote, join
 from ..synth.vae_pretrain import motion_weights
 from ..textstore import file_sha256, read_table
 from . import pretrain_run as R
+from .remote_run import run_remote_pretrain
 from .train_config import build_model_config
 from .train_data import ShardStream, collate
 
@@ -63,8 +65,8 @@ VIDEO_DEFAULTS = section_defaults("pretrain")["video"]
 _UNHASHED = ("enabled", "steps", "checkpoint_every", "keep_checkpoints", "threads")
 
 
-def pretrain_root(recipe: dict) -> Path:
-    return Path(recipe["output"]) / "pretrain"
+def pretrain_root(recipe: dict) -> Path | str:
+    return join(recipe["output"], "pretrain")
 
 
 def vae_config_of(recipe: dict) -> dict:
@@ -162,11 +164,13 @@ def vae_clips(frames: list[np.ndarray], rng: np.random.Generator, batch: int, n:
     return torch.from_numpy(np.stack(out)).permute(0, 4, 1, 2, 3).float().div(127.5).sub(1.0)
 
 
-def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
+def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False, on_checkpoint=None) -> dict:
+    """``curate pretrain vae``; ``on_checkpoint()`` runs after each saved checkpoint."""
     import torch
     from safetensors.torch import save_file
 
-    R.local_output(recipe, "pretrain vae")
+    if is_remote(recipe.get("output")):
+        return run_remote_pretrain(recipe, "vae", run_pretrain_vae, R.RUN_FILES, overwrite=overwrite, quiet=quiet)
 
     c = vae_config_of(recipe)
     seed = int(setting(recipe, "seed"))
@@ -205,7 +209,8 @@ def run_pretrain_vae(recipe: dict, overwrite: bool = False, quiet: bool = False)
         man = {"inputs": {"ingest": [str(d) for d in ingest_dirs], "episodes": len(frames),
                           "frames": int(sum(len(f) for f in frames))}, "config": {"vae": c, "vae_config": cfg.to_dict()}}
         summary = R.run_loop(run_dir, chash=chash, model=model, params=list(model.parameters()), loss_fn=loss_fn, cfg=c,
-                             seed=seed, what="pretrain-vae", manifest=man, quiet=quiet)
+                             seed=seed, what="pretrain-vae", manifest=man, quiet=quiet,
+                             on_checkpoint=on_checkpoint)
         rows = R.read_log(run_dir / "log.jsonl")
         tail = [r["reconstruction"] for r in rows[-50:]]
         with atomic.atomic_path(dest) as tmp:
@@ -240,9 +245,10 @@ def pretrain_encode_recipe(recipe: dict) -> dict:
     return r
 
 
-def pretrain_encode_dir(recipe: dict) -> Path:
+def pretrain_encode_dir(recipe: dict) -> Path | str:
     c = video_config_of(recipe)
-    return Path(c["encode_dir"]) if c["encode_dir"] else pretrain_root(recipe) / "encode"
+    d = c["encode_dir"] or join(pretrain_root(recipe), "encode")
+    return d if is_remote(d) else Path(d)
 
 
 def wan_config_json(dcfg) -> dict:
@@ -254,10 +260,12 @@ def wan_config_json(dcfg) -> dict:
             "text_dim": d["text_dim"]}
 
 
-def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
+def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = False, on_checkpoint=None) -> dict:
+    """``curate pretrain video`` on the windows of :func:`pretrain_encode_dir`; ``on_checkpoint()`` as above."""
     import torch
 
-    R.local_output(recipe, "pretrain video")
+    if is_remote(recipe.get("output")):
+        return run_remote_pretrain(recipe, "video", run_pretrain_video, R.RUN_FILES, overwrite=overwrite, quiet=quiet)
 
     c = video_config_of(recipe)
     seed = int(setting(recipe, "seed"))
@@ -305,7 +313,7 @@ def run_pretrain_video(recipe: dict, overwrite: bool = False, quiet: bool = Fals
                "config": {"video": c, "dit": cfg.video.to_dict()}}
         summary = R.run_loop(run_dir, chash=chash, model=video, params=list(video.parameters()), loss_fn=loss_fn,
                              cfg=c, seed=seed, what="pretrain-video", manifest=man, data_state=lambda: dict(pos),
-                             restore_data=restore, quiet=quiet)
+                             restore_data=restore, quiet=quiet, on_checkpoint=on_checkpoint)
         rows = R.read_log(run_dir / "log.jsonl")
         tail = [x["video_loss"] for x in rows[-50:]]
         with atomic.atomic_path(dest) as tmp:

@@ -22,7 +22,6 @@ from typing import Callable
 from .. import atomic, outputs
 from ..manifest import config_digest
 from ..stage import StageError
-from ..storage import is_remote
 from .train import _maybe_self_kill
 from .train_config import set_lr
 from .train_io import (_optimizer_state, _optimizer_tensors, _truncate_log, load_latest, log_step, read_log,
@@ -36,15 +35,6 @@ config_hash = config_digest  # the one config hash (curate.manifest)
 
 def step_seed(seed: int, step: int, salt: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{salt}:{seed}:{step}".encode()).digest()[:7], "big")
-
-
-def local_output(recipe: dict, command: str) -> Path:
-    """The recipe's ``output`` as a local folder; an object-store output is refused in one line (the
-    pretraining runs and ``curate fit`` write local folders only)."""
-    if is_remote(recipe.get("output")):
-        raise StageError(f"curate {command} writes a local output folder, not {recipe['output']}: set output to a "
-                         "local or shared-file-system path (ingest, train and score take an s3:// output)")
-    return Path(recipe["output"])
 
 
 def claim_run(out: Path, chash: str, overwrite: bool, what: str, guarded=()):
@@ -75,10 +65,12 @@ def save_checkpoint(out: Path, step: int, model_sd: dict, opt_sd: dict, state: d
 
 def run_loop(out: Path, *, chash: str, model, params: list, loss_fn: Callable[[int, object], dict], cfg: dict,
              seed: int, what: str, manifest: dict, data_state: Callable[[], dict] | None = None,
-             restore_data: Callable[[dict], None] | None = None, quiet: bool = False) -> dict:
+             restore_data: Callable[[dict], None] | None = None, quiet: bool = False,
+             on_checkpoint: Callable[[], None] | None = None) -> dict:
     """Optimise ``params`` of ``model`` for ``cfg['steps']`` steps, resuming from the run's last
     checkpoint. ``loss_fn(step, generator)`` -> {"loss": tensor, other scalar tensors...};
-    ``data_state()`` / ``restore_data(state)`` save / restore the caller's data position.
+    ``data_state()`` / ``restore_data(state)`` save / restore the caller's data position;
+    ``on_checkpoint()`` runs after each checkpoint is saved (an object-store run publishes it).
     cfg: steps, lr, warmup_steps, min_lr_ratio, betas, weight_decay, grad_clip,
     checkpoint_every, keep_checkpoints, threads. Returns a summary."""
     import torch
@@ -138,6 +130,8 @@ def run_loop(out: Path, *, chash: str, model, params: list, loss_fn: Callable[[i
                     state = {"config_hash": chash, "lr": lr, "data": data_state() if data_state else {}}
                     save_checkpoint(out, step, model.state_dict(), opt.state_dict(), state,
                                     int(cfg["keep_checkpoints"]))
+                    if on_checkpoint is not None:
+                        on_checkpoint()
         finally:
             if bar is not None:
                 bar.close()

@@ -64,7 +64,7 @@ from .train_data import ShardStream, collate, readable_shards  # noqa: F401
 from .train_io import (_copy_encoders, _optimizer_state, _optimizer_tensors, _truncate_log, load_latest,  # noqa: F401
                        log_step, read_log, save_checkpoint, write_csv_and_plot)
 from .train_cnn import run_cnn_training
-from .train_remote import remote_run, run_remote_training
+from .remote_run import remote_run, run_remote_training
 from .train_launch import _fit_ray, _ray_loop  # noqa: F401
 from .train_validation import _annotations, _ingest_dir, run_validation, validate, validation_episodes  # noqa: F401
 from ..storage import local_copy

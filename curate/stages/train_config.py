@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 from ..manifest import config_digest
+from ..storage import is_remote, join, read_json
 from ..recipe import section_defaults, setting
 from ..stage import StageError
 
@@ -74,8 +75,8 @@ def build_model_config(recipe: dict, text_dim: int | None = None, device_type: s
     return cfg
 
 
-def train_out_dir(recipe: dict) -> Path:
-    return Path(recipe["output"]) / "train"
+def train_out_dir(recipe: dict) -> Path | str:
+    return join(recipe["output"], "train")
 
 
 def encode_uris(recipe: dict) -> list[str]:
@@ -92,14 +93,21 @@ def _encode_dirs(recipe: dict) -> list[Path]:
     return [Path(x) for x in encode_uris(recipe)]
 
 
+def _config_hash_of(folder: str) -> str | None:
+    """The config hash in a stage folder's manifest (a local path, or a URI: s3://…)."""
+    if is_remote(folder):
+        return (read_json(join(folder, "_manifest.json")) or {}).get("config_hash")
+    man = Path(folder) / "_manifest.json"
+    return json.loads(man.read_text()).get("config_hash") if man.exists() else None
+
+
 def train_config_hash(recipe: dict) -> str:
+    """What a training run is: its settings and the encode runs it reads (their config hashes), not where
+    those folders are (a local cached copy of a bucket's encode folder is the same run)."""
     t = {k: v for k, v in train_config(recipe).items()
          if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "compile", "val_every",
-                      "val_episodes", "val_max_episodes", "use_gpu")}
-    hashes = []
-    for enc in _encode_dirs(recipe):
-        man = enc / "_manifest.json"
-        hashes.append(json.loads(man.read_text()).get("config_hash") if man.exists() else None)
+                      "val_episodes", "val_max_episodes", "use_gpu", "encode_dir", "ingest_dir")}
+    hashes = [_config_hash_of(u) for u in encode_uris(recipe)]
     blob = {"train": t, "model": model_config(recipe), "seed": setting(recipe, "seed"),
             "encode_config_hash": hashes[0] if len(hashes) == 1 else hashes}
     return config_digest(blob)

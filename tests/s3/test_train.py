@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 from click.testing import CliRunner
 
@@ -89,15 +88,3 @@ def test_train_to_a_bucket_resumes_after_sigkill(encoded, bucket, tmp_path):
     rp2.write_text(yaml.safe_dump({**yaml.safe_load(rp.read_text()), "model": {"preset": "cnn-baseline"}}))
     r = CliRunner().invoke(main, ["train", str(rp2)])
     assert r.exit_code == 2 and "cnn-baseline trains on the local frame store" in r.output
-
-
-@pytest.mark.parametrize("args", [["pretrain", "vae"], ["pretrain", "video"], ["fit"]])
-def test_pretrain_and_fit_refuse_an_object_store_output_in_one_line(encoded, tmp_path, args):
-    rp = tmp_path / "r.yaml"
-    rp.write_text(yaml.safe_dump(_recipe(encoded, "s3://lab/runs/x")))
-    r = CliRunner().invoke(main, [*args, str(rp)])
-    assert r.exit_code == 2, r.output
-    assert r.output.strip().splitlines()[-1] == (
-        f"error: curate {' '.join(args)} writes a local output folder, not s3://lab/runs/x: set output to a local or "
-        "shared-file-system path (ingest, train and score take an s3:// output)")
-    assert not (REPO / "s3:").exists() and not Path("s3:").exists()
