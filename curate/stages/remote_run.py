@@ -120,12 +120,25 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
                       overwrite=overwrite, config_hash=None, owned=run_files, guarded=inputs) as pub:
         summary = run_fn(local, overwrite=overwrite, quiet=quiet, on_checkpoint=pub.sync)
         if not summary.get("skipped"):
+            _name_bucket_inputs(made / "config.json", f"{out}/pretrain/_runs/{which}", [u for _, u in inputs])
             publish_tree(made, uri, last=("config.json",))
     shutil.rmtree(root, ignore_errors=True)
     summary["out"] = uri
     if summary.get("plot"):
         summary["plot"] = f"{out}/pretrain/_runs/{which}/{Path(summary['plot']).name}"
     return summary
+
+
+def _name_bucket_inputs(config: Path, run_uri: str, input_uris: list[str]) -> None:
+    """A deliverable's provenance names the bucket's run and inputs, not this machine's scratch and cache."""
+    d = json.loads(config.read_text())
+    prov = d.get("provenance") or d.get("curate") or {}  # the VAE's block; the Wan DiT folder's
+    prov["run"] = run_uri
+    if "ingest" in prov:
+        prov["ingest"] = input_uris
+    if "encode" in prov:
+        prov["encode"] = input_uris[0]
+    config.write_text(json.dumps(d, indent=2, sort_keys=True))
 
 
 class Publisher:

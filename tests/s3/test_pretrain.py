@@ -80,7 +80,9 @@ def test_pretrain_vae_to_a_bucket_resumes_after_sigkill(tmp_path, bucket):
     a = load_file(str(tmp_path / "ref" / "pretrain" / "vae" / "model.safetensors"))
     b = load_file(str(dest / "model.safetensors"))
     assert a.keys() == b.keys() and all(np.allclose(a[k].numpy(), b[k].numpy(), atol=1e-6) for k in a)
-    assert json.loads((dest / "config.json").read_text())["spatial_compression"] == 8
+    cfg = json.loads((dest / "config.json").read_text())
+    assert cfg["spatial_compression"] == 8
+    assert cfg["provenance"]["run"] == run and cfg["provenance"]["ingest"] == [f"{out}/ingest"]
     # a rerun is a no-op; another configuration is refused; --overwrite replaces only the run's keys
     assert run_pretrain_vae(rem, quiet=True)["skipped"]
     other = copy.deepcopy(rem)
@@ -132,6 +134,8 @@ def test_fit_from_and_to_a_bucket_then_score(tmp_path, bucket, ray_local):
     got = tmp_path / "got"
     man = json.loads((got / "train" / "_manifest.json").read_text())
     assert man["config"]["model"]["wan_dir"] == f"{out}/pretrain/video" and man["config"]["model"]["video_init"] == "wan"
+    assert json.loads((got / "pretrain" / "video" / "config.json").read_text())["curate"]["encode"] == \
+        f"{out}/pretrain/encode"
     enc_vae = json.loads((got / "encode" / "vae" / "config.json").read_text())
     assert enc_vae["weights_sha256"] == json.loads((got / "pretrain" / "vae" / "config.json").read_text())["weights_sha256"]
     res = CliRunner().invoke(main, ["score", str(rp), "-q", "--checkpoint", f"{out}/train/final", "--stride", "2"],
