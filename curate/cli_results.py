@@ -5,6 +5,7 @@ embedded data). They register on ``curate.cli.main``.
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 import click
@@ -12,7 +13,7 @@ import click
 from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_PARTIAL, EXIT_USAGE, StageError
-from .storage import is_remote
+from .storage import is_remote, local_copy, publish_tree
 from .bucket import filter_anywhere
 
 
@@ -158,18 +159,19 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
 
 
 @command("bench")
-@click.option("--values", type=click.Path(exists=True), default=None,
-              help="values.parquet from curate score (or a quality folder).")
-@click.option("--annotations", type=click.Path(exists=True, dir_okay=False), required=True,
+@click.option("--values", type=PathOrURI(exists=True), default=None,
+              help="values.parquet from curate score (or a quality folder); a local path or s3://….")
+@click.option("--annotations", type=PathOrURI(exists=True, dir_okay=False), required=True,
               help="annotations.parquet or .jsonl: episode_index, type, m, n, T[, dataset].")
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(["linear", "motion"]),
               help="Baselines scored through the same metrics (repeatable; default linear).")
-@click.option("--segments", type=click.Path(exists=True, dir_okay=False), default=None,
+@click.option("--segments", type=PathOrURI(exists=True, dir_okay=False), default=None,
               help="segments.parquet: detection precision/recall/IoU (default: next to --values).")
 @click.option("--dataset-root", type=click.Path(exists=True, file_okay=False), default=None,
               help="Source dataset, for the motion baseline.")
 @click.option("--group-by", default="dataset", show_default=True, help="Annotation column of the table rows.")
-@click.option("--out", type=click.Path(file_okay=False), default=None, help="Write metrics.json/md, plots here.")
+@click.option("--out", type=PathOrURI(file_okay=False), default=None,
+              help="Write metrics.json/md, plots here (a folder or s3://…: published with metrics.json last).")
 def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root, group_by, out):
     """Suboptimal-Value-Bench: Hesitation-RMSE, Retry-VOC, Expert-VOC.
 
@@ -179,6 +181,9 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
     # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
     from .stages.bench import run_bench
 
+    if values and is_remote(values):  # inputs in a bucket: read-only cached copies
+        values = _bench_copy(values)
+    annotations, segments = [_bench_copy(x) if x and is_remote(x) else x for x in (annotations, segments)]
     if values and Path(values).is_dir():
         qd = Path(values)
         values = qd / "values.parquet"
@@ -188,12 +193,23 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
         segments = Path(values).parent / "segments.parquet"
     if not baselines and values is None:
         baselines = ("linear",)
-    try:
-        run_bench(values, annotations, out=out, baselines=baselines, dataset_root=dataset_root,
-                  segments=segments, group_by=group_by, verbose=g.verbosity >= 0)
-    except (ValueError, KeyError) as exc:
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(EXIT_USAGE)
+    remote_out = out if out and is_remote(out) else None
+    with tempfile.TemporaryDirectory(prefix="curate-bench-") as tmp:
+        try:
+            run_bench(values, annotations, out=tmp if remote_out else out, baselines=baselines,
+                      dataset_root=dataset_root, segments=segments, group_by=group_by, verbose=g.verbosity >= 0)
+        except (ValueError, KeyError) as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_USAGE)
+        if remote_out:
+            publish_tree(tmp, remote_out, last=("metrics.json",))
+
+
+def _bench_copy(uri: str) -> Path:
+    """A bench input in a bucket: a file, or a quality folder's values and segments tables."""
+    if str(uri).endswith((".parquet", ".jsonl", ".json")):
+        return local_copy(uri)
+    return local_copy(uri, include=("values.parquet", "segments.parquet"))
 
 
 @command("report")

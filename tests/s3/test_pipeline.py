@@ -95,7 +95,19 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
         run("-q", "score", rec, "--checkpoint", c)  # an s3:// checkpoint on the command line
         out_f = run("filter", f"{out}/quality")
     assert "copied (uploaded), not hard-linked" in out_f
+    # curate bench with its inputs and output in the bucket: the same figures as the local bench
+    ann = tmp_path / "ann.jsonl"
+    ann.write_text("".join(json.dumps({"dataset": "ds", "episode_index": e, "type": "expert", "m": None, "n": None,
+                                       "T": t}) + "\n" for e, t in enumerate([30, 40, 24, 36])))  # source frames
+    ann_uri = f"{bucket}/annotations/ann.jsonl"
+    storage.publish(ann, ann_uri)
+    run("-q", "bench", "--values", loc / "quality", "--annotations", ann, "--out", loc / "bench")
+    run("-q", "bench", "--values", f"{rem}/quality", "--annotations", ann_uri, "--out", f"{rem}/bench")
     got = download_tree(rem, tmp_path / "got")
+    assert json.loads((got / "bench" / "metrics.json").read_text()) == json.loads((loc / "bench" / "metrics.json")
+                                                                                  .read_text())
+    assert pl.read_parquet(got / "bench" / "per_trajectory.parquet").equals(
+        pl.read_parquet(loc / "bench" / "per_trajectory.parquet"))
     assert_same(tables(loc), tables(got))
     assert_same(filtered(loc), filtered(got))
     # the manifests: done, listing exactly the keys in the bucket (the ledger included)
