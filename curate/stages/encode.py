@@ -46,6 +46,7 @@ from .. import atomic
 from ..framestore import decode_frames, iter_samples, sample_meta
 from ..recipe import section_defaults, setting
 from ..stage import ErrorRow, Plan, Stage, StageError, Unit, UnitResult, Worker
+from ..paths import check_relative, safe_join
 from ..storage import is_remote, join, local_copy
 from ..value.augment import choose_pattern, shift_frames
 from ..value.roles import select_episodes, selection_config
@@ -94,12 +95,22 @@ def episode_progress(T: int, success, labels: np.ndarray | None, source_index) -
     return (np.arange(T, dtype=np.float32) / max(T - 1, 1)), "time"
 
 
+def progress_labels_path(source: dict) -> str | None:
+    """A source's ``progress_labels`` file, inside its root (a path or a URI); None when it has none."""
+    rel = source.get("progress_labels")
+    if not rel:
+        return None
+    root = source["path"]
+    return str(join(root, check_relative(rel)) if is_remote(root) else safe_join(root, rel))
+
+
 def read_progress_labels(path: str | Path) -> dict[int, np.ndarray]:
     """A ``progress_labels`` parquet (episode_index, frame_index, progress) → {episode_index:
-    progress per source frame}; a hole takes the previous frame's label."""
+    progress per source frame}; a hole takes the previous frame's label. ``path`` may be a URI
+    (a bucket source's labels: read from a cached copy)."""
     import pyarrow.parquet as pq
 
-    t = pq.read_table(path, columns=["episode_index", "frame_index", "progress"]).to_pydict()
+    t = pq.read_table(local_copy(path), columns=["episode_index", "frame_index", "progress"]).to_pydict()
     by: dict[int, dict[int, float]] = {}
     for e, f, p in zip(t["episode_index"], t["frame_index"], t["progress"]):
         by.setdefault(int(e), {})[int(f)] = float(p)
@@ -134,8 +145,7 @@ class EncodeStage(Stage):
         self.gpus_per_worker = float(self.enc["gpus_per_worker"])
         self.cpus_per_worker = float(self.enc["cpus_per_worker"])
         self.max_workers = self.enc["max_workers"]
-        self.labels = {s["name"]: (str(Path(s["path"]) / s["progress_labels"]) if s.get("progress_labels") else None)
-                       for s in recipe["sources"]}
+        self.labels = {s["name"]: progress_labels_path(s) for s in recipe["sources"]}
         self._planned: list[dict] = []
         # checked here, before `curate ingest` does any work, not after it
         if self.enc["vae_mode"] not in ("window", "episode"):

@@ -38,7 +38,7 @@ from ..recipe import setting
 from ..stage import StageError
 from ..value.augment import choose_pattern
 from .ema import WeightEMA
-from .encode import encode_config, encoder_config, episode_progress, read_progress_labels
+from .encode import encode_config, encoder_config, episode_progress, progress_labels_path, read_progress_labels
 from .train_config import TRAIN_OUTPUTS, model_config, seed_step, set_lr, train_config, train_out_dir
 from .train_io import _optimizer_state, _optimizer_tensors, _truncate_log, log_step, read_log, write_csv_and_plot
 from .train_validation import _ingest_dir
@@ -54,8 +54,7 @@ def _episodes(recipe: dict, ingest: Path) -> list[dict]:
     pools = set(encode_config(recipe)["pools"])
     rows = [r for r in pq.read_table(cat_path).to_pylist()
             if r["status"] == "ok" and (r["pool"] or "train") in pools]
-    label_files = {s["name"]: Path(s["path"]) / s["progress_labels"] for s in recipe["sources"]
-                   if s.get("progress_labels")}
+    label_files = {s["name"]: progress_labels_path(s) for s in recipe["sources"] if s.get("progress_labels")}
     labels = {ds: read_progress_labels(p) for ds, p in label_files.items()}
     by_shard: dict[str, dict[str, dict]] = {}
     for r in rows:

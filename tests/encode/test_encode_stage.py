@@ -158,6 +158,17 @@ def test_progress_labels_and_unsuccessful(tmp_path, ray_local):
         assert np.allclose(m["values"], rewound_clip(m["anchor"], 10, per_frame, m["pattern"])[1], atol=1e-6)
     enc = {e["episode_key"]: e for e in pq.read_table(tmp_path / "encode" / "encoded.parquet").to_pylist()}
     assert enc["synth_000001"]["windows"] == 0 and "unsuccessful" in enc["synth_000001"]["skipped"]
+    # a labels file outside the source root is never read (a path, a link or a bucket key)
+    from curate.errors import PathEscapes
+    from curate.stages.encode import progress_labels_path
+
+    (tmp_path / "outside.parquet").write_bytes((src / "progress.parquet").read_bytes())
+    (src / "link.parquet").symlink_to(tmp_path / "outside.parquet")
+    for rel, root in (("../outside.parquet", str(src)), ("link.parquet", str(src)), ("/etc/x.parquet", str(src)),
+                      ("../x.parquet", "s3://b/ds")):
+        with pytest.raises(PathEscapes):
+            progress_labels_path({"path": root, "progress_labels": rel})
+    assert progress_labels_path({"path": "s3://b/ds", "progress_labels": "./p.parquet"}) == "s3://b/ds/p.parquet"
 
 
 def test_samples_match_shard_schema(encoded):

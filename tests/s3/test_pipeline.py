@@ -40,10 +40,10 @@ def checkpoint(tmp_path_factory):
                     metadata={"vae": VAE_SPEC, "text_encoder": TEXT_SPEC})
 
 
-def recipe(path: Path, src: str, out: str, checkpoint: str) -> Path:
+def recipe(path: Path, src: str, out: str, checkpoint: str, **source) -> Path:
     path.write_text(yaml.safe_dump({
         "output": out, "resolution": [64, 64], "ingest": {"episodes_per_shard": 2}, "encode": {"enabled": False},
-        "sources": [{"name": "ds", "format": "lerobot", "path": src, "fps": 5.0}],
+        "sources": [{"name": "ds", "format": "lerobot", "path": src, "fps": 5.0, **source}],
         "score": {"checkpoint": checkpoint, "episodes_per_unit": 2, "max_actors": 2}}))
     return path
 
@@ -189,12 +189,23 @@ def test_ingest_with_encode_bucket_equals_local(tmp_path, bucket, dataset, ray_l
 
     import torch
 
-    src = upload_tree(dataset["root"], f"{bucket}/datasets/ds")
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = Path(shutil.copytree(dataset["root"], tmp_path / "ds"))  # + progress labels beside the dataset
+    rows = [(e, f, f / (n - 1)) for e, n in enumerate([30, 40, 24, 36]) for f in range(n)]
+    pq.write_table(pa.table({"episode_index": [r[0] for r in rows], "frame_index": [r[1] for r in rows],
+                             "progress": [float(r[2]) ** 2 for r in rows]}), root / "progress.parquet")
+    src = upload_tree(root, f"{bucket}/datasets/ds")
     loc, rem = tmp_path / "local", f"{bucket}/runs/enc"
-    for rec, out, s in ((tmp_path / "l.yaml", loc, dataset["root"]), (tmp_path / "r.yaml", rem, src)):
-        recipe(rec, str(s), str(out), "unused")
+    for rec, out, s in ((tmp_path / "l.yaml", loc, root), (tmp_path / "r.yaml", rem, src)):
+        recipe(rec, str(s), str(out), "unused", progress_labels="progress.parquet")
         run("-q", "ingest", rec, "--encode")
     got = download_tree(rem, tmp_path / "got")
+    labels = pl.read_parquet(got / "encode" / "encoded.parquet")["label_source"].to_list()
+    assert labels == ["progress_labels"] * 4, labels  # read from the bucket, as locally
 
     def encoded(root: Path) -> dict:
         d = {"encoded": pl.read_parquet(root / "encode" / "encoded.parquet")}
