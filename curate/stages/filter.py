@@ -31,7 +31,9 @@ other layouts — written), each with the sidecars below keyed by that dataset's
 ``DIR/dropped.parquet`` (one row per dropped run and why: :mod:`.filter_dropped`,
 ``schemas/dropped.schema.json``); ``DIR/errors.parquet`` (the stages' schema: one row per output dataset that
 could not be written — left out whole while the others are written; the manifest then says ``partial``, the
-command exits 3 and a rerun redoes the output); ``DIR/_manifest.json`` (:mod:`curate.manifest`).
+command exits 3 and a rerun writes the datasets left out); ``DIR/_ledger/<dataset>.json`` (:mod:`curate.ledger`:
+each dataset written, with its report entry — the rerun of a partial output carries those over by hard link);
+``DIR/_manifest.json`` (:mod:`curate.manifest`).
 
 Sidecars (per output dataset, keyed by ITS global ``index``; :mod:`curate.lerobot.sidecars`)
 ------------------------------------------------------------------------------------------
@@ -66,6 +68,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -73,13 +76,13 @@ import numpy as np
 from .. import __version__, atomic, manifest as manifests, output_lock, outputs
 from ..lerobot import cut
 from ..recipe import section_defaults
-from ..ledger import write_errors
+from ..ledger import _load_done, _record, write_errors
 from ..outputs import ERRORS
-from ..stage import ErrorRow, StageError
+from ..stage import ErrorRow, StageError, UnitResult
 from .filter_inputs import Prepared, _action_chunk, _catalog, find_catalog, find_sources, prepare_dataset
 from .filter_quality import QualityMismatch, load_quality
 from .filter_dropped import DROPPED, write_dropped
-from .filter_write import DatasetFailed, dataset_error, finish_dataset, write_dataset
+from .filter_write import DatasetFailed, carry_over, dataset_error, finish_dataset, write_dataset
 from .filter_rules import MODES, REGISTRY, RULES, apply_rule, make_rule
 
 log = logging.getLogger(__name__)
@@ -209,11 +212,14 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
             return rep
         if not (same and old.get("status") == "partial"):
             raise StageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
-        # the rerun of a partial output (some datasets failed) redoes it whole: the output is published as one
-        # folder, so the datasets that failed are retried and the rest rewritten identically
-        log.info("%s: an earlier run of this configuration left datasets out; redoing it", out)
+        # the rerun of a partial output (some datasets failed): the ledger (``_ledger/<dataset>.json``) says which
+        # datasets are done; those are carried over by hard link, the others written, and the output published
+        # again as one folder
+        log.info("%s: an earlier run of this configuration left datasets out; writing those", out)
         overwrite = True
         _check_out(out, guarded, overwrite)
+    ledger = SimpleNamespace(out_dir=out, config_hash=lambda: chash, remote_out=None)
+    done = _load_done(ledger) if old is not None and old.get("status") == "partial" else {}
 
     q = load_quality(qdir)
     t_load, c_load = time.monotonic() - t0, time.process_time() - c0
@@ -278,11 +284,18 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
         tmp.mkdir(parents=True)
         dropped: list = []  # one pyarrow table per output dataset
         errors: list[ErrorRow] = []
+        ledger.out_dir = tmp
         for p in prepared:
             n_dropped = len(dropped)
+            if p.name in done and (out / p.name).is_dir():  # written by the earlier run of this configuration
+                carry_over(out, tmp, p.name, dropped)
+                report["datasets"][p.name] = done[p.name].records[0]
+                _record(ledger, done[p.name])
+                continue
             try:
                 report["datasets"][p.name] = write_dataset(tmp / p.name, p, q, dec, rule, mode, cfg, prov, dropped)
                 finish_dataset(tmp / p.name, report, report["datasets"][p.name], cfg, qdir)
+                _record(ledger, UnitResult(p.name, True, outputs=[p.name], records=[report["datasets"][p.name]]))
             except (cut.CutError, DatasetFailed, OSError) as e:
                 # this dataset is left out whole (its partial folder is curate's own temp); the others go on
                 errors.append(ErrorRow(p.name, "filter", type(e).__name__, dataset_error(p, e), str(p.src.root)))

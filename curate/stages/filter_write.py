@@ -11,7 +11,7 @@ import numpy as np
 
 from ..lerobot import card, cut, lineage, rabc, runs as chunk_runs, sidecars
 from ..stage import StageError
-from .filter_dropped import dataset_rows
+from .filter_dropped import DROPPED, dataset_rows
 from .filter_inputs import Prepared
 from .filter_quality import MAX_LISTED, Quality
 from .filter_rules import Decision, Rule, _honoured
@@ -48,6 +48,29 @@ def finish_dataset(root: Path, report: dict, ds: dict, cfg: FilterConfig, qdir: 
     elif cfg.compact:
         ds["note"] = "--compact applies to cut mode only (weights mode keeps the whole source)"
     card.write_card(root, report, ds, card.quality_provenance(qdir))
+
+
+def carry_over(old: Path, tmp: Path, name: str, dropped: list) -> None:
+    """Dataset ``name`` of the earlier output ``old`` into the new one ``tmp`` (hard links: the earlier
+    folder stays whole until the new one replaces it); appends its ``dropped.parquet`` rows."""
+    import os
+    import shutil
+
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    for src in sorted((old / name).rglob("*")):
+        dest = tmp / name / src.relative_to(old / name)
+        if src.is_dir():
+            dest.mkdir(parents=True, exist_ok=True)
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(src, dest)
+        except OSError:
+            shutil.copy2(src, dest)
+    t = pq.read_table(old / DROPPED).replace_schema_metadata(None)
+    dropped.append(t.filter(pc.equal(t.column("dataset"), name)))
 
 
 class DatasetFailed(Exception):

@@ -214,11 +214,21 @@ def test_a_dataset_that_cannot_be_written_is_left_out_and_the_rest_go_on(fx, tmp
     jsonschema.validate(rep, schema("filter_report.schema.json"))
     assert set(pq.read_table(out / "dropped.parquet").column("dataset").to_pylist()) <= {"clips"}
     assert json.loads((out / "_manifest.json").read_text())["status"] == "partial"
-    # the rerun retries the dataset left out
+    assert sorted(p.name for p in (out / "_ledger").iterdir()) == ["clips.json"]  # what is done
+    kept = {p.relative_to(out): p.stat().st_ino for p in (out / "clips").rglob("*") if p.is_file()}
+    clips_dropped = pq.read_table(out / "dropped.parquet").to_pylist()
+    # the rerun writes the dataset left out and carries the done one over (the same files, by hard link)
     shutil.copy(Path(v30["root"]) / gone, broken / gone)
     r = CliRunner().invoke(main, ["filter", str(q), "--out", str(out), "--top", "1.0"])
     assert r.exit_code == 0, r.output
     assert (out / "multi" / "meta" / "info.json").is_file() and (out / "clips" / "meta" / "info.json").is_file()
+    assert {p.relative_to(out): p.stat().st_ino for p in (out / "clips").rglob("*") if p.is_file()} == kept
+    assert sorted(p.name for p in (out / "_ledger").iterdir()) == ["clips.json", "multi.json"]
+    again = pq.read_table(out / "dropped.parquet").to_pylist()
+    assert [x for x in again if x["dataset"] == "clips"] == clips_dropped
+    rep2 = json.loads((out / "filter_report.json").read_text())
+    assert rep2["datasets"]["clips"] == rep["datasets"]["clips"] and list(rep2["datasets"]) == ["clips", "multi"]
+    jsonschema.validate(rep2, schema("filter_report.schema.json"))
     assert pq.read_table(out / "errors.parquet").num_rows == 0
     assert json.loads((out / "_manifest.json").read_text())["status"] == "done"
     r = CliRunner().invoke(main, ["filter", str(q), "--out", str(out), "--top", "1.0"])
