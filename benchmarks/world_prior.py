@@ -362,6 +362,9 @@ def main(argv=None) -> int:
     ap.add_argument("--k", nargs="+", type=int, default=[30], help="value-training experts per task")
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     ap.add_argument("--transfer", action="store_true", help="also the cross-task transfer runs (0 and 10 experts)")
+    ap.add_argument("--transfer-held", nargs="+", default=None, choices=TASKS,
+                    help="the held-out tasks of the transfer runs (default every task of --tasks)")
+    ap.add_argument("--no-k-runs", action="store_true", help="only the transfer runs (with --transfer)")
     ap.add_argument("--cnn-steps", type=int, default=None, help=f"cnn-baseline steps (default {CNN_STEPS})")
     ap.add_argument("--wvm-steps", type=int, default=None, help=f"WVM steps (default {WVM_STEPS})")
     ap.add_argument("--vae-steps", type=int, default=VAE_STEPS, help="curate pretrain vae steps")
@@ -402,9 +405,10 @@ def main(argv=None) -> int:
     skipped: dict = dict(prev.get("skipped") or {})
     eval_ing = eval_ingest(run, a.data, a.out, a.tasks)
     ann_all = eval_annotations(a.data, a.tasks, a.out)
-    settings = [(f"k{k}{suffix}", [source(a.data, "value", t, k) for t in a.tasks], ann_all, None) for k in a.k]
+    settings = [] if a.no_k_runs else [(f"k{k}{suffix}", [source(a.data, "value", t, k) for t in a.tasks], ann_all, None)
+                                       for k in a.k]
     if a.transfer:
-        for held in a.tasks:
+        for held in a.transfer_held or a.tasks:
             others = [t for t in a.tasks if t != held]
             ann = eval_annotations(a.data, [held], a.out)
             for n in (0, 10):

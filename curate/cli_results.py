@@ -134,7 +134,10 @@ def filter_cmd(g: Globals, quality_dir, out, top, binary, awr, tau, clip, episod
         name = name or outs[0]
         if name not in rep["datasets"]:
             raise StageError(f"--repo-id {spec}: no output dataset {name!r} (have {', '.join(outs)})")
-        dst = hub.publish(Path(out) / rep["datasets"][name]["output"], rid, overwrite=g.overwrite)
+        rel = rep["datasets"][name]["output"]
+        # an output in a bucket: placed from its cached copy (this node's lerobot home gets the files)
+        dst = hub.publish(local_copy(f"{str(out).rstrip('/')}/{rel}") if is_remote(out) else Path(out) / rel, rid,
+                          overwrite=g.overwrite)
         click.echo(f"filter: {name} -> repo id {rid} ({dst}): lerobot-train --dataset.repo_id={rid}", err=True)
     for name, d in rep["datasets"].items():
         if (d.get("honoured_by") or {}).get("warning"):

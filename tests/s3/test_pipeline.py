@@ -128,9 +128,18 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     r = CliRunner().invoke(main, ["--overwrite", "filter", f"{rem}/quality", "--top", "0.5"])
     assert r.exit_code == 2 and "did not write" in r.output, r.output
     storage.remove(f"{rem}/filtered", ["NOTES.md"])
-    run("--overwrite", "filter", f"{rem}/quality", "--top", "0.5")
+    os.environ["HF_LEROBOT_HOME"] = str(tmp_path / "hf")
+    try:  # --repo-id places the bucket's output dataset in this node's lerobot home
+        out_r = run("--overwrite", "filter", f"{rem}/quality", "--top", "0.5", "--repo-id", "lab/ds-top50")
+    finally:
+        del os.environ["HF_LEROBOT_HOME"]
+    assert "-> repo id lab/ds-top50" in out_r
     m = json.loads(storage.local_copy(f"{rem}/filtered/_manifest.json").read_text())
     assert sorted(storage.listing(f"{rem}/filtered")) == m["files"]  # nothing stale, nothing foreign
+    placed = tmp_path / "hf" / "lab" / "ds-top50"
+    want = {k[len("ds/"):]: v for k, v in storage.listing(f"{rem}/filtered").items() if k.startswith("ds/")}
+    assert sorted(p.relative_to(placed).as_posix() for p in placed.rglob("*") if p.is_file()) == sorted(want)
+    assert all((placed / k).stat().st_size == v["size"] for k, v in want.items())
 
 
 def _cli(args, env_extra=None, timeout=300):
