@@ -14,6 +14,7 @@ from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_PARTIAL, EXIT_USAGE, StageError
 from .storage import is_remote, local_copy, publish_tree
+from .storage import isfile as storage_isfile
 from .bucket import filter_anywhere
 
 
@@ -216,21 +217,22 @@ def _bench_copy(uri: str) -> Path:
 
 
 @command("report")
-@click.argument("quality_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--bench", "bench_dir", type=click.Path(exists=True, file_okay=False), default=None,
+@click.argument("quality_dir", type=PathOrURI(exists=True, file_okay=False))
+@click.option("--bench", "bench_dir", type=PathOrURI(exists=True, file_okay=False), default=None,
               help="Folder with metrics.json from curate bench (default: <output>/bench).")
-@click.option("--annotations", type=click.Path(exists=True, dir_okay=False), default=None,
+@click.option("--annotations", type=PathOrURI(exists=True, dir_okay=False), default=None,
               help="Ground-truth annotations, for the value-vs-truth curves and the detection check.")
-@click.option("--filter-report", type=click.Path(exists=True, dir_okay=False), default=None,
+@click.option("--filter-report", type=PathOrURI(exists=True, dir_okay=False), default=None,
               help="filter_report.json from curate filter (default: one beside QUALITY_DIR made from it).")
-@click.option("--ingest", "ingest_dir", type=click.Path(exists=True, file_okay=False), default=None,
+@click.option("--ingest", "ingest_dir", type=PathOrURI(exists=True, file_okay=False), default=None,
               help="Ingest folder (catalog + source roots), for the videos (default: <output>/ingest).")
 @click.option("--source", "source_roots", multiple=True, metavar="NAME=PATH",
               help="Source root of dataset NAME, where it moved since ingest (repeatable).")
 @click.option("--videos", type=click.Choice(["link", "copy", "none"]), default="link", show_default=True,
               help="Source mp4 files into the report folder: hard link (else copy), copy, or none.")
-@click.option("--out", type=click.Path(), default=None,
-              help="Report folder (default: QUALITY_DIR/../report); open OUT/index.html.")
+@click.option("--out", type=PathOrURI(), default=None,
+              help="Report folder (default: QUALITY_DIR/../report; s3://…: published with index.html last); "
+                   "open OUT/index.html.")
 def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos,
                out):
     """A self-contained report folder of a scored run (page, data and source videos).
@@ -238,6 +240,13 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     \b
     Example: curate report out/quality --annotations data/synth/annotations.parquet
     """
+    if is_remote(quality_dir):  # a run in a bucket: its tables from cached copies, the report published
+        _report_from_bucket(quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos, out)
+    else:
+        _report(quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos, out)
+
+
+def _report(quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos, out) -> None:
     import json
 
     # why local: loads numpy/pyarrow; imported when the command runs (`curate --help` stays light)
@@ -269,6 +278,31 @@ def report_cmd(g: Globals, quality_dir, bench_dir, annotations, filter_report, i
     if fr_path:
         click.echo(f"filter run: {fr_path}", err=True)
     click.echo(f"report: {page}", err=True)
+
+
+def _report_from_bucket(quality_dir, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos,
+                        out) -> None:
+    """``curate report`` of a quality folder in a bucket: the quality tables, bench metrics, filter report
+    and catalog from cached copies (the defaults beside QUALITY_DIR, as locally), the source videos by
+    their keys, and the report folder written locally, then published (``index.html`` last) when ``out``
+    is a URI. A local ``out`` (default: a folder ``report`` here) stays local."""
+    root = str(quality_dir).rstrip("/").rsplit("/", 1)[0]
+    bench_dir, annotations, filter_report, ingest_dir = [
+        local_copy(x) if x and is_remote(x) else x for x in (bench_dir, annotations, filter_report, ingest_dir)]
+    if bench_dir is None and storage_isfile(f"{root}/bench/metrics.json"):
+        bench_dir = local_copy(f"{root}/bench", include=("metrics.json",))
+    if filter_report is None and storage_isfile(f"{root}/filtered/filter_report.json"):
+        filter_report = local_copy(f"{root}/filtered/filter_report.json")
+    if ingest_dir is None and storage_isfile(f"{root}/ingest/_manifest.json"):
+        ingest_dir = local_copy(f"{root}/ingest", include=("episodes.parquet", "_manifest.json"))
+    qd = local_copy(quality_dir)
+    remote_out = out if out and is_remote(out) else None
+    with tempfile.TemporaryDirectory(prefix="curate-report-") as tmp:
+        dest = Path(tmp) / "report" if remote_out else Path(out or "report")
+        _report(qd, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos, dest)
+        if remote_out:
+            publish_tree(dest, remote_out, last=("index.html",))
+            click.echo(f"report: published to {remote_out}/index.html", err=True)
 
 
 @command("demo")

@@ -12,7 +12,10 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import PathEscapes
 from ..lerobot.meta_writer import link_or_copy
+from ..paths import check_relative
+from ..storage import is_remote, local_copy
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -57,6 +60,14 @@ class MediaLinker:
         return self._done[key]
 
     def _bring(self, dataset: str, root, rel: str) -> tuple[str | None, str | None]:
+        if is_remote(root):  # a bucket source: the object under its root, from the read-only cache
+            try:
+                inside = Path(check_relative(rel))
+                src = local_copy(f"{str(root).rstrip('/')}/{inside.as_posix()}")
+            except (PathEscapes, OSError) as e:
+                self.refused.append(f"{dataset}: {rel}: {e}")
+                return None, f"video not found: {rel}"
+            return self._place(dataset, src, inside)
         try:
             base = Path(root).resolve(strict=True)
             src = (base / rel).resolve(strict=True)
@@ -66,7 +77,9 @@ class MediaLinker:
         if not src.is_relative_to(base) or not src.is_file():
             self.refused.append(f"{dataset}: {rel}: resolves outside the dataset root {base} (or is not a file)")
             return None, f"{rel} resolves outside the dataset root: not linked"
-        inside = src.relative_to(base)
+        return self._place(dataset, src, src.relative_to(base))
+
+    def _place(self, dataset: str, src: Path, inside: Path) -> tuple[str, None]:
         dest_rel = Path("media") / safe_name(dataset) / inside
         dest = self.folder / dest_rel
         size = src.stat().st_size

@@ -108,6 +108,15 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
                                                                                   .read_text())
     assert pl.read_parquet(got / "bench" / "per_trajectory.parquet").equals(
         pl.read_parquet(loc / "bench" / "per_trajectory.parquet"))
+    # curate report of the run in the bucket: the same page files, the source videos fetched by key
+    run("-q", "report", loc / "quality", "--annotations", ann, "--out", loc / "report")
+    run("-q", "report", f"{rem}/quality", "--annotations", ann_uri, "--out", f"{rem}/report")
+    got = download_tree(rem, tmp_path / "got")
+    files = [sorted(p.relative_to(d).as_posix() for p in d.rglob("*") if p.is_file())
+             for d in (loc / "report", got / "report")]
+    assert files[0] == files[1] and "index.html" in files[0]
+    media = [f for f in files[0] if f.startswith("media/") and f.endswith(".mp4")]
+    assert media and all((loc / "report" / f).read_bytes() == (got / "report" / f).read_bytes() for f in media)
     assert_same(tables(loc), tables(got))
     assert_same(filtered(loc), filtered(got))
     # the manifests: done, listing exactly the keys in the bucket (the ledger included)
