@@ -1,5 +1,6 @@
 """The ``curate`` commands that make and verify datasets: ``ingest`` (catalog, frame store, pre-encode),
-``synth`` (the embedded robot dataset) and ``check`` (verify a filtered dataset against its sidecars).
+``synth`` (the embedded robot dataset), ``check`` (verify a filtered dataset against its sidecars) and
+``cache`` (the object-store download cache).
 They register on ``curate.cli.main``.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ import click
 from .cli import (Globals, _run, command, finish, load_recipe, recipe_argument, run_options, schema_option, set_option,
                   start_ray, typed_overrides)
 from .stage import check_output
+from .storage import cache_entries, cache_root, prune_cache
 
 
 
@@ -142,3 +144,34 @@ def check_cmd(g: Globals, dataset, source_roots, trace, as_json):
             click.echo(f"  note: {n}", err=True)
     if not res["ok"]:
         sys.exit(1)
+
+
+@command("cache")
+@click.option("--prune", is_flag=True, help="Delete entries (least recently used first); with no limit, all of them.")
+@click.option("--max-gb", type=click.FloatRange(min=0), default=None, help="With --prune: keep at most this much.")
+@click.option("--older-than-days", type=click.FloatRange(min=0), default=None,
+              help="With --prune: delete entries unused for longer than this.")
+@click.option("--dry-run", is_flag=True, help="With --prune: list what would be deleted, delete nothing.")
+def cache_cmd(g: Globals, prune, max_gb, older_than_days, dry_run):
+    """The download cache of object-store inputs ($CURATE_CACHE, default ~/.cache/curate/objects):
+    its size, or --prune it. Prune between runs: an entry a running stage still reads must stay.
+
+    \b
+    Example: curate cache --prune --max-gb 50
+    """
+    if not prune and (max_gb is not None or older_than_days is not None or dry_run):
+        raise click.UsageError("--max-gb, --older-than-days and --dry-run go with --prune")
+    entries = cache_entries()
+    total = sum(e["bytes"] for e in entries)
+    click.echo(f"cache: {cache_root()}: {len(entries)} entries, {total / 1e9:.3f} GB", err=True)
+    if not prune:
+        return
+    gone = prune_cache(None if max_gb is None else int(max_gb * 1e9),
+                       None if older_than_days is None else older_than_days * 86400, dry_run=dry_run)
+    for e in gone:
+        if g.verbosity > 0 or dry_run:
+            click.echo(f"  {'would delete' if dry_run else 'deleted'} {e['path'].name} ({e['bytes']:,} bytes: "
+                       f"{', '.join(e['names'])})", err=True)
+    freed = sum(e["bytes"] for e in gone)
+    click.echo(f"cache: {'would delete' if dry_run else 'deleted'} {len(gone)} entries, {freed / 1e9:.3f} GB; "
+               f"{(total - freed) / 1e9:.3f} GB left", err=True)

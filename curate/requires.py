@@ -41,6 +41,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "curate ingest": MODEL + RAY + VIDEO,
     "curate synth": VIDEO,
     "curate check": (),
+    "curate cache": (),
     "curate train": MODEL,  # + Ray when train.workers > 1 (init_ray checks)
     "curate score": MODEL + RAY + VIDEO,
     "curate pretrain vae": MODEL + VIDEO,

@@ -25,7 +25,9 @@ import json
 import logging
 import os
 import re
+import shutil
 import stat
+import time
 import uuid
 from pathlib import Path
 from typing import Any, Iterable
@@ -198,6 +200,50 @@ def _key(*parts: Any) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
+_ENTRY = re.compile(r"^[0-9a-f]{20}$")  # a cache entry's folder name (_key)
+
+
+def _used(entry: Path) -> None:
+    """Mark a cache entry as just used (its folder's mtime orders :func:`prune_cache`)."""
+    with contextlib.suppress(OSError):
+        os.utime(entry)
+
+
+def cache_entries(root: Path | None = None) -> list[dict]:
+    """The cache's entries (only folders named as curate names them), least recently used first:
+    {path, bytes, used (epoch s), uris (what was copied: the names inside)}."""
+    root = root or cache_root()
+    out = []
+    for d in sorted(root.iterdir()) if root.is_dir() else []:
+        if not (d.is_dir() and _ENTRY.match(d.name)):
+            continue
+        files = [f for f in d.rglob("*") if f.is_file()]
+        out.append({"path": d, "bytes": sum(f.stat().st_size for f in files), "used": d.stat().st_mtime,
+                    "names": sorted(x.name for x in d.iterdir() if not x.name.startswith("."))})
+    return sorted(out, key=lambda e: e["used"])
+
+
+def prune_cache(max_bytes: int | None = None, older_than_s: float | None = None, dry_run: bool = False,
+                root: Path | None = None) -> list[dict]:
+    """Delete whole cache entries, least recently used first, until the cache holds at most ``max_bytes``
+    and none unused for more than ``older_than_s`` (both None: every entry). Only curate's entries are
+    touched. An entry a running process still reads must not be pruned: prune between runs. Returns
+    the entries deleted (or that would be, with ``dry_run``)."""
+    entries = cache_entries(root)
+    total = sum(e["bytes"] for e in entries)
+    now = time.time()
+    gone = []
+    for e in entries:
+        old = older_than_s is not None and now - e["used"] > older_than_s
+        over = max_bytes is not None and total > max_bytes
+        if (max_bytes is None and older_than_s is None) or old or over:
+            gone.append(e)
+            total -= e["bytes"]
+            if not dry_run:
+                shutil.rmtree(e["path"])  # read-only files in a writable folder: removable
+    return gone
+
+
 def _read_only(root: Path) -> None:
     for p in [root, *root.rglob("*")]:
         if p.is_file():
@@ -223,6 +269,7 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
         if not dest.is_file():
             _download_all([(p, dest)], fs)
             _read_only(dest.parent)
+        _used(dest.parent)
         return dest
     objs = _objects(uri, include)
     parent = uri.rsplit("/", 1)[0]
@@ -233,6 +280,7 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
                               {s: sorted((r, v["etag"]) for r, v in o.items()) for s, o in sib.items()})
     dest = top / name
     if (top / ".complete").is_file():
+        _used(top)
         return dest
     pairs = [(f"{p}/{r}", dest / r) for r in objs]
     ppath = p.rsplit("/", 1)[0]

@@ -32,6 +32,38 @@ def test_uri_helpers(tmp_path, bucket):
     assert not b.stat().st_mode & 0o222  # read-only
 
 
+def test_cache_prune_deletes_least_recently_used_entries_only(tmp_path, bucket, monkeypatch):
+    import os
+    import time
+
+    from click.testing import CliRunner
+
+    from curate.cli import main
+
+    monkeypatch.setenv("CURATE_CACHE", str(tmp_path / "cache"))
+    paths = {}
+    for i, (name, size) in enumerate((("a", 1000), ("b", 2000), ("c", 3000))):
+        _put(f"{bucket}/o/{name}.bin", b"x" * size)
+        paths[name] = storage.local_copy(f"{bucket}/o/{name}.bin")
+        os.utime(paths[name].parent, (time.time() - 100 + i, time.time() - 100 + i))  # a, b, c in that order
+    assert storage.local_copy(f"{bucket}/o/a.bin") == paths["a"]  # a hit: a is now the most recent
+    (tmp_path / "cache" / "notes").mkdir()
+    (tmp_path / "cache" / "notes" / "mine.txt").write_text("not curate's")
+    r = CliRunner().invoke(main, ["cache"])
+    assert r.exit_code == 0 and "3 entries, 0.000 GB" in r.output
+    r = CliRunner().invoke(main, ["cache", "--prune", "--max-gb", "0.000004", "--dry-run"])
+    assert r.exit_code == 0 and "would delete 1 entries" in r.output and all(p.exists() for p in paths.values())
+    r = CliRunner().invoke(main, ["cache", "--prune", "--max-gb", "0.000004"])  # 6000 bytes -> at most 4000
+    assert r.exit_code == 0 and "deleted 1 entries" in r.output, r.output
+    assert not paths["b"].exists() and paths["a"].exists() and paths["c"].exists()
+    r = CliRunner().invoke(main, ["cache", "--prune"])
+    assert r.exit_code == 0 and "deleted 2 entries" in r.output
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["notes"]  # never what curate did not write
+    assert storage.local_copy(f"{bucket}/o/b.bin").read_bytes() == b"x" * 2000  # fetched again when needed
+    r = CliRunner().invoke(main, ["cache", "--max-gb", "1"])
+    assert r.exit_code == 2 and "go with --prune" in r.output
+
+
 def test_checkpoint_copy_brings_its_encoders(tmp_path, bucket):
     (tmp_path / "train" / "final").mkdir(parents=True)
     (tmp_path / "train" / "final" / "config.json").write_text("{}")
