@@ -12,6 +12,15 @@ from click.testing import CliRunner
 from curate.cli import main
 
 
+def fit_recipe(out: str, sources: list[dict]) -> dict:
+    """The smallest `curate fit` recipe: 32-px frames, every step 3 optimizer steps."""
+    small = {"steps": 3, "batch_size": 2, "warmup_steps": 1, "checkpoint_every": 2, "threads": 1}
+    return {"output": out, "resolution": [32, 32], "sources": sources, "encode": {"window_stride": 2},
+            "model": {"preset": "wvm-tiny", "lam": 1.0},
+            "pretrain": {"vae": {**small, "crop": 16, "spatial_compression": 8}, "video": {**small, "shuffle_buffer": 4}},
+            "train": {**small, "checkpoint_every": 0}}
+
+
 @pytest.mark.slow
 def test_fit_end_to_end_then_score_and_rerun_skips(tmp_path, ray_local):
     import pyarrow.parquet as pq
@@ -22,18 +31,10 @@ def test_fit_end_to_end_then_score_and_rerun_skips(tmp_path, ray_local):
     run_synth(tmp_path / "expert", episodes=3, seed=0, types=("expert",), **kw)
     run_synth(tmp_path / "mixed", episodes=2, seed=1, types=("expert",), **kw)  # other scenes, no labels read
     out = tmp_path / "out"
-    small = {"steps": 3, "batch_size": 2, "warmup_steps": 1, "checkpoint_every": 2, "threads": 1}
-    recipe = {
-        "output": str(out), "resolution": [32, 32],
-        "sources": [{"name": "expert", "format": "lerobot", "path": str(tmp_path / "expert"), "fps": 5,
-                     "progress_labels": "progress.parquet", "value_episodes": [0, 1]},
-                    {"name": "mixed", "format": "lerobot", "path": str(tmp_path / "mixed"), "fps": 5,
-                     "role": "pretrain"}],
-        "encode": {"window_stride": 2},
-        "model": {"preset": "wvm-tiny", "lam": 1.0},
-        "pretrain": {"vae": {**small, "crop": 16, "spatial_compression": 8},
-                     "video": {**small, "shuffle_buffer": 4}},
-        "train": {**small, "checkpoint_every": 0}}
+    recipe = fit_recipe(str(out), [
+        {"name": "expert", "format": "lerobot", "path": str(tmp_path / "expert"), "fps": 5,
+         "progress_labels": "progress.parquet", "value_episodes": [0, 1]},
+        {"name": "mixed", "format": "lerobot", "path": str(tmp_path / "mixed"), "fps": 5, "role": "pretrain"}])
     rp = tmp_path / "r.yaml"
     rp.write_text(yaml.safe_dump(recipe))
     res = CliRunner().invoke(main, ["fit", str(rp), "-q"], catch_exceptions=False)

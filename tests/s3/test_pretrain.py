@@ -19,6 +19,7 @@ from click.testing import CliRunner
 from curate.cli import main
 from curate.stages.train import read_log
 from tests.encode._data import tiny_recipe
+from tests.pretrain.test_fit import fit_recipe
 from tests.pretrain.test_pretrain import VAE, _ingest
 from tests.s3.conftest import download_tree, upload_tree
 
@@ -108,15 +109,7 @@ def test_fit_from_and_to_a_bucket_then_score(tmp_path, bucket, ray_local):
     run_synth(tmp_path / "expert", episodes=3, seed=0, types=("expert",), **kw)
     upload_tree(tmp_path / "expert", f"{bucket}/data/expert")
     out = f"{bucket}/runs/fit"
-    small = {"steps": 3, "batch_size": 2, "warmup_steps": 1, "checkpoint_every": 2, "threads": 1}
-    recipe = {
-        "output": out, "resolution": [32, 32],
-        "sources": [{"name": "expert", "format": "lerobot", "path": f"{bucket}/data/expert", "fps": 5}],
-        "encode": {"window_stride": 2},
-        "model": {"preset": "wvm-tiny", "lam": 1.0},
-        "pretrain": {"vae": {**small, "crop": 16, "spatial_compression": 8},
-                     "video": {**small, "shuffle_buffer": 4}},
-        "train": {**small, "checkpoint_every": 0}}
+    recipe = fit_recipe(out, [{"name": "expert", "format": "lerobot", "path": f"{bucket}/data/expert", "fps": 5}])
     rp = tmp_path / "r.yaml"
     rp.write_text(yaml.safe_dump(recipe))
     res = CliRunner().invoke(main, ["fit", str(rp), "-q"], catch_exceptions=False)
