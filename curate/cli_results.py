@@ -4,8 +4,8 @@ embedded data). They register on ``curate.cli.main``.
 """
 from __future__ import annotations
 
+import contextlib
 import sys
-import tempfile
 from pathlib import Path
 
 import click
@@ -13,7 +13,7 @@ import click
 from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_PARTIAL, EXIT_USAGE, StageError
-from .storage import is_remote, local_copy, publish_tree
+from .storage import is_remote, local_copy, publishing
 from .storage import isfile as storage_isfile
 from .bucket import filter_anywhere
 
@@ -197,16 +197,13 @@ def bench_cmd(g: Globals, values, annotations, baselines, segments, dataset_root
         segments = Path(values).parent / "segments.parquet"
     if not baselines and values is None:
         baselines = ("linear",)
-    remote_out = out if out and is_remote(out) else None
-    with tempfile.TemporaryDirectory(prefix="curate-bench-") as tmp:
+    with publishing(out, last=("metrics.json",)) if out else contextlib.nullcontext() as dest:
         try:
-            run_bench(values, annotations, out=tmp if remote_out else out, baselines=baselines,
-                      dataset_root=dataset_root, segments=segments, group_by=group_by, verbose=g.verbosity >= 0)
+            run_bench(values, annotations, out=dest, baselines=baselines, dataset_root=dataset_root,
+                      segments=segments, group_by=group_by, verbose=g.verbosity >= 0)
         except (ValueError, KeyError) as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_USAGE)
-        if remote_out:
-            publish_tree(tmp, remote_out, last=("metrics.json",))
 
 
 def _bench_copy(uri: str) -> Path:
@@ -296,13 +293,10 @@ def _report_from_bucket(quality_dir, bench_dir, annotations, filter_report, inge
     if ingest_dir is None and storage_isfile(f"{root}/ingest/_manifest.json"):
         ingest_dir = local_copy(f"{root}/ingest", include=("episodes.parquet", "_manifest.json"))
     qd = local_copy(quality_dir)
-    remote_out = out if out and is_remote(out) else None
-    with tempfile.TemporaryDirectory(prefix="curate-report-") as tmp:
-        dest = Path(tmp) / "report" if remote_out else Path(out or "report")
+    with publishing(out or "report", last=("index.html",)) as dest:
         _report(qd, bench_dir, annotations, filter_report, ingest_dir, source_roots, videos, dest)
-        if remote_out:
-            publish_tree(dest, remote_out, last=("index.html",))
-            click.echo(f"report: published to {remote_out}/index.html", err=True)
+    if is_remote(out):
+        click.echo(f"report: published to {out}/index.html", err=True)
 
 
 @command("demo")

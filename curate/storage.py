@@ -27,10 +27,11 @@ import os
 import re
 import shutil
 import stat
+import tempfile
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 from .errors import InputError
 
@@ -211,7 +212,7 @@ def _used(entry: Path) -> None:
 
 def cache_entries(root: Path | None = None) -> list[dict]:
     """The cache's entries (only folders named as curate names them), least recently used first:
-    {path, bytes, used (epoch s), uris (what was copied: the names inside)}."""
+    {path, bytes, used (epoch s), names (what was copied: the names inside)}."""
     root = root or cache_root()
     out = []
     for d in sorted(root.iterdir()) if root.is_dir() else []:
@@ -357,6 +358,18 @@ def remove(uri: str, rels: Iterable[str]) -> list[str]:
 
 def is_temp_key(rel: str) -> bool:
     return bool(_TEMP.match(rel.rsplit("/", 1)[-1]))
+
+
+@contextlib.contextmanager
+def publishing(out: str | os.PathLike, last: Iterable[str] = (MANIFEST,)) -> Iterator[Path]:
+    """The local folder to write the output ``out`` into: ``out`` itself for a path; for a URI a temporary
+    folder, published to ``out`` (the ``last`` files after the others) when the block ends without an error."""
+    if not is_remote(out):
+        yield Path(out)
+        return
+    with tempfile.TemporaryDirectory(prefix="curate-out-") as tmp:
+        yield Path(tmp)
+        publish_tree(tmp, str(out), last=last)
 
 
 def publish_tree(local: str | os.PathLike, uri: str, *, last: Iterable[str] = (MANIFEST,)) -> list[str]:

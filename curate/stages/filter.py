@@ -218,8 +218,10 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
         log.info("%s: an earlier run of this configuration left datasets out; writing those", out)
         overwrite = True
         _check_out(out, guarded, overwrite)
-    ledger = SimpleNamespace(out_dir=out, config_hash=lambda: chash, remote_out=None)
-    done = _load_done(ledger) if old is not None and old.get("status") == "partial" else {}
+    def ledger(folder: Path) -> SimpleNamespace:  # what curate.ledger reads of a stage
+        return SimpleNamespace(out_dir=folder, config_hash=lambda: chash, remote_out=None)
+
+    done = _load_done(ledger(out)) if old is not None and old.get("status") == "partial" else {}
 
     q = load_quality(qdir)
     t_load, c_load = time.monotonic() - t0, time.process_time() - c0
@@ -284,18 +286,17 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
         tmp.mkdir(parents=True)
         dropped: list = []  # one pyarrow table per output dataset
         errors: list[ErrorRow] = []
-        ledger.out_dir = tmp
         for p in prepared:
             n_dropped = len(dropped)
             if p.name in done and (out / p.name).is_dir():  # written by the earlier run of this configuration
                 carry_over(out, tmp, p.name, dropped)
                 report["datasets"][p.name] = done[p.name].records[0]
-                _record(ledger, done[p.name])
+                _record(ledger(tmp), done[p.name])
                 continue
             try:
                 report["datasets"][p.name] = write_dataset(tmp / p.name, p, q, dec, rule, mode, cfg, prov, dropped)
                 finish_dataset(tmp / p.name, report, report["datasets"][p.name], cfg, qdir)
-                _record(ledger, UnitResult(p.name, True, outputs=[p.name], records=[report["datasets"][p.name]]))
+                _record(ledger(tmp), UnitResult(p.name, True, outputs=[p.name], records=[report["datasets"][p.name]]))
             except (cut.CutError, DatasetFailed, OSError) as e:
                 # this dataset is left out whole (its partial folder is curate's own temp); the others go on
                 errors.append(ErrorRow(p.name, "filter", type(e).__name__, dataset_error(p, e), str(p.src.root)))

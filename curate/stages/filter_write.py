@@ -53,22 +53,13 @@ def finish_dataset(root: Path, report: dict, ds: dict, cfg: FilterConfig, qdir: 
 def carry_over(old: Path, tmp: Path, name: str, dropped: list) -> None:
     """Dataset ``name`` of the earlier output ``old`` into the new one ``tmp`` (hard links: the earlier
     folder stays whole until the new one replaces it); appends its ``dropped.parquet`` rows."""
-    import os
-    import shutil
-
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    for src in sorted((old / name).rglob("*")):
-        dest = tmp / name / src.relative_to(old / name)
-        if src.is_dir():
-            dest.mkdir(parents=True, exist_ok=True)
-            continue
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(src, dest)
-        except OSError:
-            shutil.copy2(src, dest)
+    from ..lerobot.meta_writer import link_or_copy
+
+    for src in sorted(p for p in (old / name).rglob("*") if p.is_file()):
+        link_or_copy(src, tmp / name / src.relative_to(old / name))
     t = pq.read_table(old / DROPPED).replace_schema_metadata(None)
     dropped.append(t.filter(pc.equal(t.column("dataset"), name)))
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -26,7 +25,7 @@ from .. import atomic
 from ..stage import StageError, run_stage
 from .encode import EncodeStage, encode_out_dir
 from .ingest import IngestStage, ingest_out_dir
-from ..storage import is_remote, isfile, join, publish, read_json
+from ..storage import is_remote, isfile, join, publishing, read_json
 from .pretrain import (pretrain_encode_dir, pretrain_encode_recipe, pretrain_root, run_pretrain_vae, run_pretrain_video,
                        vae_config_of, video_config_of)
 from .train import run_train, train_config, train_config_hash, train_out_dir
@@ -133,9 +132,5 @@ def _stale_vae(enc_dir: Path) -> bool:
 
 def _write(out, steps: dict) -> None:
     doc = {"steps": steps, "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    if not is_remote(out):
-        atomic.write_json(Path(out) / "fit.json", doc)
-        return
-    with tempfile.TemporaryDirectory() as d:
-        atomic.write_json(Path(d) / "fit.json", doc)
-        publish(Path(d) / "fit.json", f"{str(out).rstrip('/')}/fit.json")
+    with publishing(out, last=()) as d:
+        atomic.write_json(d / "fit.json", doc)

@@ -113,9 +113,7 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
     shutil.rmtree(made, ignore_errors=True)
     if not overwrite and isfile(f"{uri}/config.json"):  # lets the run see it is done (or replace it)
         made.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copytree(local_copy(uri), made)
-        for p in [made, *made.rglob("*")]:
-            p.chmod(0o755 if p.is_dir() else 0o644)
+        shutil.copytree(local_copy(uri), made, copy_function=shutil.copyfile)  # writable: not the cache's mode
     with mirrored_run(f"pretrain-{which}", f"{out}/pretrain/_runs/{which}", root / "pretrain" / "_runs" / which,
                       overwrite=overwrite, config_hash=None, owned=run_files, guarded=inputs) as pub:
         summary = run_fn(local, overwrite=overwrite, quiet=quiet, on_checkpoint=pub.sync)

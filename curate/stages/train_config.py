@@ -4,11 +4,11 @@ share), the WVM config a recipe builds, the output/encode folders and the config
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from pathlib import Path
 
 from ..manifest import config_digest
+from ..manifest import read as read_manifest
 from ..storage import is_remote, join, read_json
 from ..recipe import section_defaults, setting
 from ..stage import StageError
@@ -95,10 +95,8 @@ def _encode_dirs(recipe: dict) -> list[Path]:
 
 def _config_hash_of(folder: str) -> str | None:
     """The config hash in a stage folder's manifest (a local path, or a URI: s3://…)."""
-    if is_remote(folder):
-        return (read_json(join(folder, "_manifest.json")) or {}).get("config_hash")
-    man = Path(folder) / "_manifest.json"
-    return json.loads(man.read_text()).get("config_hash") if man.exists() else None
+    m = (read_json(join(folder, "_manifest.json")) or {}) if is_remote(folder) else read_manifest(folder)
+    return m.get("config_hash")
 
 
 def train_config_hash(recipe: dict) -> str:
