@@ -76,6 +76,8 @@ CNN_STEPS = 1500
 WVM_STEPS = 4000
 # the pretraining budget (separate from the value step), per pretraining seed
 VAE_STEPS, VIDEO_STEPS = 1500, 3000
+# --vae-motion-weight: the domain VAE's reconstruction weight on what moves (None = recipes/own_data.yaml's)
+VAE_MOTION_WEIGHT: float | None = None
 # value-window density of the WVM columns (--window-stride, --copies): {} = the demo recipe's encode
 ENCODE_OVERRIDES: dict = {}
 # frame size of every recipe (--res; the data must be generated at it: robosuite_data.py --res)
@@ -87,6 +89,8 @@ def pretrain_section() -> dict:
     the benchmark's step budgets."""
     pre = copy.deepcopy(yaml.safe_load((REPO / "recipes" / "own_data.yaml").read_text())["pretrain"])
     pre["vae"]["steps"], pre["video"]["steps"] = VAE_STEPS, VIDEO_STEPS
+    if VAE_MOTION_WEIGHT is not None:
+        pre["vae"]["motion_weight"] = VAE_MOTION_WEIGHT
     return pre
 
 
@@ -353,7 +357,7 @@ def render(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS, RES
+    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS, RES, VAE_MOTION_WEIGHT
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("out/robosuite"))
     ap.add_argument("--out", type=Path, default=REPO / "out" / "world_prior")
@@ -369,6 +373,8 @@ def main(argv=None) -> int:
     ap.add_argument("--wvm-steps", type=int, default=None, help=f"WVM steps (default {WVM_STEPS})")
     ap.add_argument("--vae-steps", type=int, default=VAE_STEPS, help="curate pretrain vae steps")
     ap.add_argument("--video-steps", type=int, default=VIDEO_STEPS, help="curate pretrain video steps")
+    ap.add_argument("--vae-motion-weight", type=float, default=None,
+                    help="the domain VAE's motion_weight (0 = plain reconstruction; default own_data.yaml's)")
     ap.add_argument("--pretrain-seed", type=int, default=None,
                     help="pretrain the world model once with this seed and share it across value seeds "
                          "(default: once per value seed)")
@@ -396,7 +402,7 @@ def main(argv=None) -> int:
     if a.copies:
         ENCODE_OVERRIDES["copies"], suffix = a.copies, suffix + f"_c{a.copies}"
     CNN_STEPS, WVM_STEPS = a.cnn_steps or CNN_STEPS, a.wvm_steps or WVM_STEPS
-    VAE_STEPS, VIDEO_STEPS = a.vae_steps, a.video_steps
+    VAE_STEPS, VIDEO_STEPS, VAE_MOTION_WEIGHT = a.vae_steps, a.video_steps, a.vae_motion_weight
     a.out.mkdir(parents=True, exist_ok=True)
     run = Runner(a.curate_cli, a.out / "commands.log", a.dry_run)
     res_path = a.out / "results.json"

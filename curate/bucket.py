@@ -32,6 +32,13 @@ def scratch_for(uri: str) -> Path:
     return base / _key(uri)
 
 
+def rank_scratch(uri: str, rank: int) -> Path:
+    """A training rank's own folder for the output ``uri`` (``$CURATE_WORKER_SCRATCH`` or the temp dir):
+    ranks on one node do not share it, and nodes share nothing."""
+    base = Path(os.environ.get("CURATE_WORKER_SCRATCH") or tempfile.gettempdir())
+    return base / f"curate-train-{_key(uri)}-rank{rank}"
+
+
 class RemoteClaim:
     """An output prefix checked, locked and ready for a stage (the bucket twin of outputs.Claim)."""
 

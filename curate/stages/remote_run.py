@@ -12,8 +12,13 @@
   deleted, and the manifest (``done``) goes last. A pretraining run publishes its deliverable
   (``pretrain/vae`` or ``pretrain/video``, ``config.json`` last) before that manifest.
 
-One process only (``train.workers: 1``) and the WVM loop only: the ``cnn-baseline`` reads the frame
-store, which stays local.
+The ``cnn-baseline`` reads the frame store instead of encode folders: ``train.ingest_dir`` (default
+<output>/ingest), from a cached copy when it is in a bucket. A finished run's ``final/curate.json``
+names the bucket's folders, not this machine's scratch and cache paths.
+
+``train.workers > 1`` (:func:`run_remote_group`): the driver holds the claim while each Ray Train rank
+works in a folder of its own (nodes share no folder) filled with the earlier run's files; rank 0
+publishes as above (:func:`run_remote_rank`).
 """
 from __future__ import annotations
 
@@ -27,16 +32,29 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Iterator
 
-from ..bucket import open_remote_output, publish_changed, scratch_for, snapshot
+from ..bucket import open_remote_output, publish_changed, rank_scratch, scratch_for, snapshot
 from ..stage import StageError
-from ..storage import LOCK, MANIFEST, _fs, is_remote, isfile, local_copy, publish, publish_tree, remove
+from ..storage import (LOCK, MANIFEST, _fs, is_remote, isfile, join, local_copy, publish, publish_tree, read_json,
+                       remove)
+from .train_cnn import _config_hash as cnn_config_hash, run_cnn_training
+from .train_launch import launch
 from .train_config import TRAIN_OUTPUTS, encode_uris, model_config, train_config, train_config_hash
 
 log = logging.getLogger(__name__)
 
 
+def _cnn(recipe: dict) -> bool:
+    return model_config(recipe)["preset"] == "cnn-baseline"
+
+
+def _ingest_uri(recipe: dict) -> str:
+    """The frame store the cnn-baseline trains on: ``train.ingest_dir`` or <output>/ingest."""
+    return str((recipe.get("train") or {}).get("ingest_dir") or join(recipe["output"], "ingest"))
+
+
 def remote_run(recipe: dict) -> bool:
-    return is_remote(recipe.get("output")) or any(is_remote(u) for u in encode_uris(recipe))
+    ins = [_ingest_uri(recipe)] if _cnn(recipe) else encode_uris(recipe)
+    return is_remote(recipe.get("output")) or any(is_remote(u) for u in ins)
 
 
 @contextlib.contextmanager
@@ -54,33 +72,106 @@ def mirrored_run(name: str, uri: str, scratch: Path, *, overwrite: bool, config_
         pub.sync()
 
 
+def local_inputs(recipe: dict) -> tuple[dict, dict[str, str]]:
+    """The recipe with its training inputs in a bucket (the encode folders; the cnn-baseline's frame
+    store) replaced by this machine's cached copies, and {copy: URI} of those copies."""
+    cnn = _cnn(recipe)
+    uris = [_ingest_uri(recipe)] if cnn else encode_uris(recipe)
+    if not any(is_remote(u) for u in uris):
+        return recipe, {}
+    copies = {u: str(local_copy(u)) for u in uris}
+    t = {**(recipe.get("train") or {}),
+         ("ingest_dir" if cnn else "encode_dir"): copies[uris[0]] if len(uris) == 1 else list(copies.values())}
+    return {**copy.deepcopy(recipe), "train": t}, {str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}
+
+
 def run_remote_training(recipe: dict, run_training, *, overwrite: bool = False, quiet: bool = False) -> dict:
-    """``run_training(recipe, overwrite=, quiet=, out_dir=, on_checkpoint=)`` on local copies of the
-    inputs, publishing to the bucket (module docstring). Returns its summary."""
-    if model_config(recipe)["preset"] == "cnn-baseline":
-        raise StageError("model.preset cnn-baseline trains on the local frame store: give it a local output "
-                         "(an object-store output or encode folder is for the WVM)")
-    if int(train_config(recipe)["workers"]) > 1:
-        raise StageError("train.workers > 1 with an object-store output or encode folder is not supported: "
-                         "train with train.workers: 1, or on a shared file system")
+    """One process: ``run_training`` (the WVM loop) or the cnn-baseline's, both called as ``fn(recipe,
+    overwrite=, quiet=, out_dir=, on_checkpoint=)``, on local copies of the inputs, publishing to the
+    bucket (module docstring). Returns the run's summary."""
     t = recipe.get("train") or {}
-    if int(train_config(recipe)["val_every"]) and is_remote(t.get("ingest_dir") or recipe["output"]):
+    cnn = _cnn(recipe)
+    if not cnn and int(train_config(recipe)["val_every"]) and is_remote(t.get("ingest_dir") or recipe["output"]):
         raise StageError("train.val_every reads the ingest folder's frames: with an object-store output set "
                          "train.ingest_dir to a local copy of it, or train.val_every: 0")
-    uris = encode_uris(recipe)
-    local = copy.deepcopy(recipe)
-    dirs = [str(local_copy(u)) for u in uris]
-    local["train"] = {**(recipe.get("train") or {}), "encode_dir": dirs[0] if len(dirs) == 1 else dirs}
+    fn = run_cnn_training if cnn else run_training
+    local, where = local_inputs(recipe)
     if not is_remote(recipe["output"]):
-        return run_training(local, overwrite=overwrite, quiet=quiet)
-    uri = str(recipe["output"]).rstrip("/") + "/train"
+        return fn(local, overwrite=overwrite, quiet=quiet)
+    uri = join(recipe["output"], "train")
     scratch = scratch_for(uri)
-    with mirrored_run("train", uri, scratch, overwrite=overwrite, config_hash=train_config_hash(local),
-                      owned=TRAIN_OUTPUTS, guarded=[("encode folder", u) for u in uris]) as pub:
-        summary = run_training(local, quiet=quiet, out_dir=scratch, on_checkpoint=pub.sync)
+    chash = cnn_config_hash(local) if cnn else train_config_hash(local)
+    with mirrored_run("train", uri, scratch, overwrite=overwrite, config_hash=chash, owned=TRAIN_OUTPUTS,
+                      guarded=_guarded(recipe)) as pub:
+        summary = fn(local, overwrite=False, quiet=quiet, out_dir=scratch, on_checkpoint=pub.sync)
+        name_bucket_paths(scratch / "final" / "curate.json", {str(scratch.resolve()): uri, **where})
     if summary.get("plot"):  # the scratch folder is gone: name the published plot
         summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
     return summary
+
+
+def _guarded(recipe: dict) -> list[tuple[str, str]]:
+    if _cnn(recipe):
+        return [("ingest folder", _ingest_uri(recipe))]
+    return [("encode folder", u) for u in encode_uris(recipe)]
+
+
+def run_remote_group(recipe: dict, *, overwrite: bool = False, quiet: bool = False) -> dict:
+    """``train.workers > 1`` with ``output: s3://…``: the driver claims the run's prefix (lock, ownership,
+    ``--overwrite``) and holds it while the Ray Train ranks run :func:`run_remote_rank` — each in a folder
+    of its own, as nodes share no folder — then returns the summary of the manifest rank 0 published."""
+    t = train_config(recipe)
+    uri = join(recipe["output"], "train")
+    scratch = scratch_for(uri)
+    stage = SimpleNamespace(name="train", remote_out=uri, out_dir=scratch, guarded_paths=lambda: _guarded(recipe))
+    with open_remote_output(stage, overwrite=overwrite, config_hash=train_config_hash(recipe),
+                            owned=TRAIN_OUTPUTS) as claim:
+        launch(recipe, t, scratch, int(t["workers"]), quiet, remote={"uri": uri, "prior": claim.prior_files})
+    summary = dict((read_json(f"{uri}/{MANIFEST}") or {}).get("summary") or {})
+    if summary.get("plot"):
+        summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
+    return summary
+
+
+def run_remote_rank(recipe: dict, where: dict[str, str], remote: dict, rank: int, world: int, quiet: bool) -> None:
+    """One rank of :func:`run_remote_group` (``recipe``: its inputs already this node's cached copies,
+    ``where``: {copy: URI}): a folder of this rank's own filled with the earlier run's files (the
+    checkpoint every rank resumes from); rank 0 publishes each checkpoint as it is saved and, at the
+    end, the rest and the manifest (last)."""
+    from .train import run_training  # why local: a true cycle — train imports this module
+
+    uri = remote["uri"]
+    folder = rank_scratch(uri, rank)
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    pub = Publisher(SimpleNamespace(name="train", remote_out=uri, out_dir=folder), remote["prior"])
+    try:
+        pub.fetch()
+        run_training(recipe, quiet=quiet, rank=rank, world=world, out_dir=folder,
+                     on_checkpoint=pub.sync if rank == 0 else None)
+        if rank == 0:
+            name_bucket_paths(folder / "final" / "curate.json", {str(folder.resolve()): uri, **where})
+            pub.sync()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def name_bucket_paths(path: Path, where: dict[str, str]) -> None:
+    """Rewrite the JSON file ``path``: every string that starts with a local folder of ``where`` (the
+    run's scratch, the cached copies of its inputs) names the bucket's URI instead."""
+    def swap(x):
+        if isinstance(x, dict):
+            return {k: swap(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [swap(v) for v in x]
+        if isinstance(x, str):
+            for loc, uri in where.items():
+                if x == loc or x.startswith(loc + "/"):
+                    return uri + x[len(loc):]
+        return x
+
+    if path.is_file():
+        path.write_text(json.dumps(swap(json.loads(path.read_text())), indent=2))
 
 
 def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], run_files: tuple[str, ...], *,

@@ -36,8 +36,8 @@ same losses as an uninterrupted one (same seed, same machine, CPU).
 Data parallel: ``train.workers > 1`` runs the same loop in ``ray.train.torch.TorchTrainer``
 workers (gloo on CPU, NCCL on GPU); each rank reads every ``world``-th sample of the same
 global stream and gradients are all-reduced (averaged) before each optimizer step; rank 0
-logs and checkpoints into the output folder (which must be shared storage on a
-multi-node cluster). ``train.strategy: fsdp`` shards parameters, gradients and optimizer
+logs and checkpoints into the output folder (a local one must be shared storage on a
+multi-node cluster; with ``output: s3://…`` the nodes share nothing: :mod:`.remote_run`). ``train.strategy: fsdp`` shards parameters, gradients and optimizer
 state instead (FSDP2, one unit per MoT layer: :mod:`curate.stages.fsdp`), the same update
 and the same checkpoint format; with activation checkpointing (``model.grad_checkpointing``)
 that is how the paper-size model trains on GPUs.
@@ -64,10 +64,10 @@ from .train_data import ShardStream, collate, readable_shards  # noqa: F401
 from .train_io import (_copy_encoders, _optimizer_state, _optimizer_tensors, _truncate_log, load_latest,  # noqa: F401
                        log_step, read_log, save_checkpoint, write_csv_and_plot)
 from .train_cnn import run_cnn_training
-from .remote_run import remote_run, run_remote_training
+from .remote_run import remote_run, run_remote_group, run_remote_training
 from .train_launch import _fit_ray, _ray_loop  # noqa: F401
 from .train_validation import _annotations, _ingest_dir, run_validation, validate, validation_episodes  # noqa: F401
-from ..storage import local_copy
+from ..storage import is_remote, local_copy
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ def run_training(recipe: dict, overwrite: bool = False, quiet: bool = False, ran
     A single process claims its output folder; in a Ray Train group the driver (:func:`run_train`) does.
     ``on_checkpoint()``: called after each checkpoint is saved (an object-store run publishes it)."""
     if world > 1:
-        return _run_training(recipe, quiet, rank, world, out_dir, None)
+        return _run_training(recipe, quiet, rank, world, out_dir, None, on_checkpoint)
     out = Path(out_dir) if out_dir else train_out_dir(recipe)
     with _claim_output(recipe, out, overwrite) as claim:
         return _run_training(recipe, quiet, rank, world, out, claim, on_checkpoint)
@@ -323,16 +323,16 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
 
 def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
     """Entry point of ``curate train``: one process, or ``train.workers`` Ray Train workers."""
-    if remote_run(recipe):  # an s3://… output or encode folder
+    t = train_config(recipe)
+    workers = int(t["workers"])
+    if workers > 1 and model_config(recipe)["preset"] != "cnn-baseline":
+        if is_remote(recipe["output"]):  # nodes share no folder: each rank has its own, rank 0 publishes
+            return run_remote_group(recipe, overwrite=overwrite, quiet=quiet)
+        out = train_out_dir(recipe)
+        with _claim_output(recipe, out, overwrite) as claim:  # checked, locked, cleared once on the driver
+            return _fit_ray(recipe, t, out, workers, quiet, claim)  # ranks copy bucket inputs themselves
+    if remote_run(recipe):  # an s3://… output or input
         return run_remote_training(recipe, run_training, overwrite=overwrite, quiet=quiet)
     if model_config(recipe)["preset"] == "cnn-baseline":  # the no-world-model reference: its own loop
         return run_cnn_training(recipe, overwrite=overwrite, quiet=quiet)
-    t = train_config(recipe)
-    out = train_out_dir(recipe)
-    workers = int(t["workers"])
-    if workers <= 1:
-        return run_training(recipe, overwrite=overwrite, quiet=quiet)
-    with _claim_output(recipe, out, overwrite) as claim:  # checked, locked, cleared once on the driver
-        return _fit_ray(recipe, t, out, workers, quiet, claim)
-
-
+    return run_training(recipe, overwrite=overwrite, quiet=quiet)

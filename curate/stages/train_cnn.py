@@ -139,17 +139,20 @@ def _shift(x, max_shift: int, gen):
     return torch.stack([p[b, :, oy:oy + R, ox:ox + W] for b, (oy, ox) in enumerate(off.tolist())]).reshape(x.shape)
 
 
-def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dict:
-    """``curate train`` for ``model.preset: cnn-baseline``: the output folder checked, locked and
-    claimed as for the WVM (:func:`curate.outputs.open_output`), then the loop (resumes)."""
+def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False, out_dir: Path | None = None,
+                     on_checkpoint=None) -> dict:
+    """``curate train`` for ``model.preset: cnn-baseline``: the output folder (``out_dir``, default
+    <output>/train) checked, locked and claimed as for the WVM (:func:`curate.outputs.open_output`),
+    then the loop (resumes). ``on_checkpoint()``: called after each checkpoint is saved."""
     if int(train_config(recipe)["workers"]) > 1:
         raise StageError("model.preset cnn-baseline trains in one process (train.workers: 1)")
-    with outputs.open_output(train_out_dir(recipe), "train", guarded=[("ingest folder", _ingest_dir(recipe))],
+    out = Path(out_dir) if out_dir else train_out_dir(recipe)
+    with outputs.open_output(out, "train", guarded=[("ingest folder", _ingest_dir(recipe))],
                              overwrite=overwrite, config_hash=_config_hash(recipe), owned=TRAIN_OUTPUTS) as claim:
-        return _run_cnn_training(recipe, quiet, claim)
+        return _run_cnn_training(recipe, quiet, claim, out, on_checkpoint)
 
 
-def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
+def _run_cnn_training(recipe: dict, quiet: bool, claim, out: Path, on_checkpoint) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
@@ -158,7 +161,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
     from ..models.text import pad_embeddings
 
     t_cfg, m_cfg = train_config(recipe), model_config(recipe)
-    out, seed, chash = train_out_dir(recipe), int(setting(recipe, "seed")), _config_hash(recipe)
+    seed, chash = int(setting(recipe, "seed")), _config_hash(recipe)
     if t_cfg["threads"]:
         torch.set_num_threads(int(t_cfg["threads"]))
     t_load = time.monotonic()
@@ -222,6 +225,8 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim) -> dict:
         atomic.write_json(latest, {"step": st, "path": f"checkpoints/{d.name}"})
         for old in sorted((out / "checkpoints").glob("step_*"))[:-max(int(t_cfg["keep_checkpoints"]), 1)]:
             shutil.rmtree(old, ignore_errors=True)
+        if on_checkpoint is not None:
+            on_checkpoint()
 
     model.train()
     try:

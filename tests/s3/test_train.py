@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from click.testing import CliRunner
 
@@ -84,7 +85,95 @@ def test_train_to_a_bucket_resumes_after_sigkill(encoded, bucket, tmp_path):
     # a rerun of the finished run is refused only for another configuration; --overwrite deletes listed keys
     r = CliRunner().invoke(main, ["train", str(rp), "--lr", "0.002"])
     assert r.exit_code == 2 and "another configuration" in r.output
-    rp2 = tmp_path / "cnn.yaml"
-    rp2.write_text(yaml.safe_dump({**yaml.safe_load(rp.read_text()), "model": {"preset": "cnn-baseline"}}))
-    r = CliRunner().invoke(main, ["train", str(rp2)])
-    assert r.exit_code == 2 and "cnn-baseline trains on the local frame store" in r.output
+    # its provenance names the bucket's folders, not this machine's scratch and cache
+    meta = json.loads((got_dir / "final" / "curate.json").read_text())
+    assert meta["encode_dir"] == f"{rem}/encode"
+    assert meta["vae"]["dir"] == f"{rem}/train/encoders/vae"
+    assert meta["text_encoder"]["dir"] == f"{rem}/train/encoders/text_encoder"
+
+
+def _local_paths(x) -> list[str]:
+    """Every string in a JSON value that names a local absolute path."""
+    if isinstance(x, dict):
+        return [p for v in x.values() for p in _local_paths(v)]
+    if isinstance(x, list):
+        return [p for v in x for p in _local_paths(v)]
+    return [x] if isinstance(x, str) and x.startswith("/") else []
+
+
+def test_cnn_baseline_trains_from_and_to_a_bucket(bucket, tmp_path):
+    """The no-world-model reference reads a bucket's frame store and publishes its checkpoints there:
+    the losses of a local run, resumed from the bucket's checkpoint, and it scores from the bucket."""
+    import fsspec.core
+    import pyarrow.parquet as pq
+
+    from curate.stage import StageError, run_stage
+    from curate.stages.score import ScoreStage
+    from tests.encode._data import TASKS, smooth_episode
+    from tests.helpers import make_ingested
+    from tests.train.test_cnn_baseline import _recipe as cnn_recipe
+
+    root = tmp_path / "c"
+    make_ingested(root / "ingest", [{"frames": smooth_episode(T, i), "task": TASKS[i % 2]}
+                                    for i, T in enumerate([12, 16, 10, 14])], per_shard=2)
+    ref = cnn_recipe(root, 6)
+    ref["train"]["checkpoint_every"] = 3
+    run_train(ref, quiet=True)
+    want = read_log(root / "train" / "log.jsonl")
+
+    rem = f"{bucket}/runs/cnn"
+    upload_tree(root / "ingest", f"{rem}/ingest")
+    r = {**copy.deepcopy(ref), "output": rem}
+    run_train({**r, "train": {**r["train"], "steps": 3}}, quiet=True)  # stops at the step-3 checkpoint
+    rep = run_train(r, quiet=True)                                     # resumes from it, in the bucket
+    assert rep["steps"] == 6 and rep["plot"] == f"{rem}/train/loss.png"
+    got_dir = download_tree(f"{rem}/train", tmp_path / "got")
+    m = json.loads((got_dir / "_manifest.json").read_text())
+    assert m["status"] == "done" and m["resumed_from_step"] == 3
+    assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
+    got = read_log(got_dir / "log.jsonl")
+    assert [x["step"] for x in got] == list(range(1, 7))
+    assert np.allclose([x["loss"] for x in got], [x["loss"] for x in want], rtol=1e-5, atol=1e-7)
+    meta = json.loads((got_dir / "final" / "curate.json").read_text())
+    assert meta["ingest_dir"] == f"{rem}/ingest" and not _local_paths(meta), meta
+    fs, key = fsspec.core.url_to_fs(rem)
+    assert not [k for k in fs.find(key) if ".tmp-" in k]
+
+    srep = run_stage(ScoreStage(tmp_path / "quality", {**r, "score": {"checkpoint": f"{rem}/train/final",
+                                                                      "ingest": str(root / "ingest")}}))
+    assert srep.exit_code == 0, srep.line()
+    vals = pq.read_table(tmp_path / "quality" / "values.parquet").column("value").to_pylist()
+    assert vals and all(np.isfinite(vals))
+    with pytest.raises(StageError, match="another configuration"):
+        run_train({**r, "train": {**r["train"], "lr": 1e-2}}, quiet=True)
+
+
+def test_two_ray_train_workers_train_to_a_bucket(encoded, bucket, tmp_path, ray_local):
+    """train.workers 2 with the output and encode folder in a bucket: each rank works in a folder of
+    its own and reads its node's cached copy of the encode folder; rank 0 publishes. A rerun with more
+    steps resumes from the bucket's checkpoint and ends on the losses of a local two-worker run."""
+    import fsspec.core
+
+    root, _ = encoded
+    kw = dict(steps=4, checkpoint_every=2, workers=2, cpus_per_worker=1)
+    ref = _recipe(encoded, str(tmp_path / "ref"), encode_dir=str(root / "encode"), **kw)
+    run_train(ref, quiet=True)
+    want = read_log(tmp_path / "ref" / "train" / "log.jsonl")
+
+    rem = f"{bucket}/runs/dp"
+    upload_tree(root / "encode", f"{rem}/encode")
+    r = _recipe(encoded, rem, **kw)
+    run_train({**r, "train": {**r["train"], "steps": 2}}, quiet=True)
+    rep = run_train(r, quiet=True)
+    assert rep["steps"] == 4 and rep["plot"] == f"{rem}/train/loss.png"
+    got_dir = download_tree(f"{rem}/train", tmp_path / "got")
+    m = json.loads((got_dir / "_manifest.json").read_text())
+    assert m["status"] == "done" and m["resumed_from_step"] == 2
+    assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
+    got = read_log(got_dir / "log.jsonl")
+    assert [x["samples"] for x in got] == [x["samples"] for x in want] == [8, 16, 24, 32]
+    for k in ("loss", "value_loss", "grad_norm", "lr"):
+        assert np.allclose([x[k] for x in got], [x[k] for x in want], rtol=1e-5, atol=1e-7), k
+    assert not _local_paths(json.loads((got_dir / "final" / "curate.json").read_text())["encode_dir"])
+    fs, key = fsspec.core.url_to_fs(rem)
+    assert not [k for k in fs.find(key) if ".tmp-" in k]
