@@ -304,8 +304,15 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
     if not remote_in and not is_remote(out):
         return run_filter(quality_dir, out, cfg, catalog=catalog, sources=sources, recipe=recipe, overwrite=overwrite)
     qlocal, ing = quality_dir, None
+    where: dict[str, str] = {}  # {local copy: URI}: what the report and the configuration name
+
+    def copied(uri, **kw) -> str:
+        c = local_copy(uri, **kw)
+        where.update({str(c): str(uri).rstrip("/"), str(Path(c).resolve()): str(uri).rstrip("/")})
+        return str(c)
+
     if is_remote(quality_dir):
-        qlocal = local_copy(quality_dir, include=QUALITY_FILES)
+        qlocal = copied(quality_dir, include=QUALITY_FILES)
         ing = ((read_json(f"{str(quality_dir).rstrip('/')}/{MANIFEST}") or {}).get("inputs") or {}).get("ingest")
     if catalog is None and is_remote(ing):
         catalog = ing
@@ -315,16 +322,17 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
         if not cat.endswith(".parquet"):
             ing_inputs = (read_json(f"{cat}/{MANIFEST}") or {}).get("inputs") or {}
             cat = f"{cat}/episodes.parquet"
-        catalog = str(local_copy(cat))
+        catalog = copied(cat)
     # every source root that is a URI (recipe, ingest manifest, --source) -> its local copy
     named = {s["name"]: s.get("path") for s in rec_srcs}
     named.update({n: s.get("path") for n, s in ing_inputs.items() if isinstance(s, dict)})
     named.update(srcs)
     for name, p in named.items():
         if is_remote(p):
-            srcs[name] = str(local_copy(p))
+            srcs[name] = copied(p)
     if not is_remote(out):
-        return run_filter(qlocal, out, cfg, catalog=catalog, sources=srcs, recipe=recipe, overwrite=overwrite)
+        return run_filter(qlocal, out, cfg, catalog=catalog, sources=srcs, recipe=recipe, overwrite=overwrite,
+                          where=where)
 
     uri = str(out).rstrip("/")
     check_remote_location(uri, [("input quality folder", quality_dir), ("catalog", catalog)]
@@ -355,7 +363,7 @@ def filter_anywhere(run_filter, quality_dir, out, cfg, *, catalog=None, sources=
                 (local_out / MANIFEST).write_text(json.dumps(m))
         try:
             rep = run_filter(qlocal, local_out, dataclasses.replace(cfg, hardlink=False), catalog=catalog,
-                             sources=srcs, recipe=recipe, overwrite=overwrite)
+                             sources=srcs, recipe=recipe, overwrite=overwrite, where=where)
             if rep.get("already_done"):
                 return rep
             old_files = set((old or {}).get("files") or [])

@@ -13,7 +13,7 @@ import click
 from . import recipe as rcp
 from .cli import Globals, PathOrURI, command, run_options, schema_option, set_option, start_ray
 from .stage import EXIT_PARTIAL, EXIT_USAGE, StageError
-from .storage import is_remote, local_copy, publishing
+from .storage import is_remote, local_copy, publishing, read_json, subfolders
 from .storage import isfile as storage_isfile
 from .bucket import filter_anywhere
 
@@ -288,8 +288,11 @@ def _report_from_bucket(quality_dir, bench_dir, annotations, filter_report, inge
         local_copy(x) if x and is_remote(x) else x for x in (bench_dir, annotations, filter_report, ingest_dir)]
     if bench_dir is None and storage_isfile(f"{root}/bench/metrics.json"):
         bench_dir = local_copy(f"{root}/bench", include=("metrics.json",))
-    if filter_report is None and storage_isfile(f"{root}/filtered/filter_report.json"):
-        filter_report = local_copy(f"{root}/filtered/filter_report.json")
+    if filter_report is None:  # as locally: a filter run one folder beside QUALITY_DIR that read it
+        quri = str(quality_dir).rstrip("/")
+        filter_report = next((local_copy(f"{root}/{d}/filter_report.json") for d in subfolders(root)
+                              if ((read_json(f"{root}/{d}/filter_report.json") or {}).get("inputs") or {})
+                              .get("quality") == quri), None)
     if ingest_dir is None and storage_isfile(f"{root}/ingest/_manifest.json"):
         ingest_dir = local_copy(f"{root}/ingest", include=("episodes.parquet", "_manifest.json"))
     qd = local_copy(quality_dir)

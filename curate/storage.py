@@ -91,6 +91,16 @@ def isfile(uri: str | os.PathLike) -> bool:
     return _fresh(fs, p).isfile(p)
 
 
+def subfolders(uri: str) -> list[str]:
+    """The names of the folders (common prefixes) one level under the prefix ``uri``."""
+    fs, p = _fs(uri)
+    try:
+        found = _fresh(fs, p).ls(p.rstrip("/"), detail=True)
+    except FileNotFoundError:
+        return []
+    return sorted(str(x["name"]).rstrip("/").rsplit("/", 1)[-1] for x in found if x.get("type") == "directory")
+
+
 def readable(uri: str) -> str | None:
     """Why ``uri`` cannot be read (None: something is there): the driver's check before Ray starts."""
     try:
@@ -290,6 +300,30 @@ def local_copy(uri: str | os.PathLike, include: Iterable[str] | None = None,
     _read_only(top)
     (top / ".complete").write_text("")
     return dest
+
+
+def rename_paths(x: Any, where: dict[str, str]) -> Any:
+    """A JSON value with every string that names a local folder of ``where`` (or a path inside it)
+    naming its URI instead: provenance of a run on cached copies names what it read."""
+    if isinstance(x, dict):
+        return {k: rename_paths(v, where) for k, v in x.items()}
+    if isinstance(x, list):
+        return [rename_paths(v, where) for v in x]
+    if isinstance(x, str):
+        for loc, uri in where.items():
+            if x == loc or x.startswith(loc.rstrip("/") + "/"):
+                return uri + x[len(loc):]
+    return x
+
+
+def copy_stamp(path: str | os.PathLike, where: dict[str, str]) -> str | None:
+    """The cache key of the copy ``path`` lies in (it hashes the URI and every ETag: the same on any
+    machine for the same objects), or None when ``path`` is not under a copy of ``where``."""
+    p = str(Path(path).resolve())
+    for loc in where:
+        if p == loc or p.startswith(loc.rstrip("/") + "/"):
+            return Path(loc).parent.name
+    return None
 
 
 def _objects(uri: str, include: Iterable[str] | None) -> dict[str, dict]:

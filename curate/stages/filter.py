@@ -79,6 +79,7 @@ from ..recipe import section_defaults
 from ..ledger import _load_done, _record, write_errors
 from ..outputs import ERRORS
 from ..stage import ErrorRow, StageError, UnitResult
+from ..storage import copy_stamp, rename_paths
 from .filter_inputs import Prepared, _action_chunk, _catalog, find_catalog, find_sources, prepare_dataset
 from .filter_quality import QualityMismatch, load_quality
 from .filter_dropped import DROPPED, write_dropped
@@ -182,8 +183,11 @@ def _read_json_file(p: Path) -> dict:
 
 def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: FilterConfig, *,
                catalog: str | None = None, sources: dict[str, str] | None = None, recipe: dict | None = None,
-               overwrite: bool = False, provenance: dict | None = None) -> dict:
-    """Run ``curate filter``; returns the report (also written to ``out/filter_report.json``)."""
+               overwrite: bool = False, provenance: dict | None = None, where: dict[str, str] | None = None) -> dict:
+    """Run ``curate filter``; returns the report (also written to ``out/filter_report.json``).
+    ``where``: {local copy: URI} of inputs read from a bucket (:func:`curate.bucket.filter_anywhere`):
+    the report and the configuration name the URIs and the copies' cache keys (URI + ETags), not
+    this machine's cache paths and mtimes, so a rerun from another node is the same run."""
     t0, c0 = time.monotonic(), time.process_time()
     cfg.check()
     mode = cfg.resolved_mode()
@@ -191,10 +195,11 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     out = Path(out)
     cat_path = find_catalog(qdir, catalog)
     specs = find_sources(cat_path, dict(sources or {}), recipe)
-    inputs = {"quality": str(qdir.resolve()), "catalog": str(cat_path.resolve()),
-              "sources": {k: {"format": v.get("format"), "path": v.get("path")} for k, v in sorted(specs.items())}}
+    where = where or {}
+    inputs = rename_paths({"quality": str(qdir.resolve()), "catalog": str(cat_path.resolve()), "sources": {
+        k: {"format": v.get("format"), "path": v.get("path")} for k, v in sorted(specs.items())}}, where)
     # a rescored quality folder or a new catalog under the same paths is another input
-    stamp = {p.name: [p.stat().st_size, p.stat().st_mtime_ns] for p in
+    stamp = {p.name: copy_stamp(p, where) or [p.stat().st_size, p.stat().st_mtime_ns] for p in
              [qdir / "chunks.parquet", qdir / "values.parquet", qdir / "episodes.parquet", cat_path] if p.is_file()}
     chash = config_hash(cfg, {**inputs, "stamp": stamp})
     guarded = [("input quality folder", qdir), ("catalog folder", cat_path.parent)] + [
@@ -279,7 +284,7 @@ def run_filter(quality_dir: str | os.PathLike, out: str | os.PathLike, cfg: Filt
     }
     if report["chunks_kept"] is not None:
         report["kept_fraction"] = report["chunks_kept"] / max(report["chunks_finite"], 1)
-    prov = {"curate": __version__, "rule": cfg.rule, "kappa": kappa, "quality": str(qdir.resolve()),
+    prov = {"curate": __version__, "rule": cfg.rule, "kappa": kappa, "quality": inputs["quality"],
             "model": (provenance or {}).get("model", "curate-wvm")}
     with lock, atomic.atomic_path(out) as tmp:
         _check_out(out, guarded, overwrite)  # again, under the lock

@@ -35,7 +35,7 @@ from typing import Callable, Iterator
 from ..bucket import open_remote_output, publish_changed, rank_scratch, scratch_for, snapshot
 from ..stage import StageError
 from ..storage import (LOCK, MANIFEST, _fs, is_remote, isfile, join, local_copy, publish, publish_tree, read_json,
-                       remove)
+                       remove, rename_paths)
 from .train_cnn import _config_hash as cnn_config_hash, run_cnn_training
 from .train_launch import launch
 from .train_config import TRAIN_OUTPUTS, encode_uris, model_config, train_config, train_config_hash
@@ -157,21 +157,10 @@ def run_remote_rank(recipe: dict, where: dict[str, str], remote: dict, rank: int
 
 
 def name_bucket_paths(path: Path, where: dict[str, str]) -> None:
-    """Rewrite the JSON file ``path``: every string that starts with a local folder of ``where`` (the
-    run's scratch, the cached copies of its inputs) names the bucket's URI instead."""
-    def swap(x):
-        if isinstance(x, dict):
-            return {k: swap(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return [swap(v) for v in x]
-        if isinstance(x, str):
-            for loc, uri in where.items():
-                if x == loc or x.startswith(loc + "/"):
-                    return uri + x[len(loc):]
-        return x
-
+    """Rewrite the JSON file ``path`` so that it names the bucket's URIs instead of the local folders
+    of ``where`` (the run's scratch, the cached copies of its inputs)."""
     if path.is_file():
-        path.write_text(json.dumps(swap(json.loads(path.read_text())), indent=2))
+        path.write_text(json.dumps(rename_paths(json.loads(path.read_text()), where), indent=2))
 
 
 def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], run_files: tuple[str, ...], *,

@@ -95,6 +95,10 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
         run("-q", "score", rec, "--checkpoint", c)  # an s3:// checkpoint on the command line
         out_f = run("filter", f"{out}/quality")
     assert "copied (uploaded), not hard-linked" in out_f
+    # the filter report names what it read by URI, not this machine's cached copies
+    fr = storage.read_json(f"{rem}/filtered/filter_report.json")["inputs"]
+    assert (fr["quality"], fr["catalog"], fr["sources"]["ds"]["path"]) == (
+        f"{rem}/quality", f"{rem}/ingest/episodes.parquet", src)
     # curate bench with its inputs and output in the bucket: the same figures as the local bench
     ann = tmp_path / "ann.jsonl"
     ann.write_text("".join(json.dumps({"dataset": "ds", "episode_index": e, "type": "expert", "m": None, "n": None,
@@ -117,6 +121,7 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     assert files[0] == files[1] and "index.html" in files[0]
     media = [f for f in files[0] if f.startswith("media/") and f.endswith(".mp4")]
     assert media and all((loc / "report" / f).read_bytes() == (got / "report" / f).read_bytes() for f in media)
+    assert "Filter run" in (got / "report" / "index.html").read_text()  # the filter run beside the quality folder
     assert_same(tables(loc), tables(got))
     assert_same(filtered(loc), filtered(got))
     # the manifests: done, listing exactly the keys in the bucket (the ledger included)
@@ -129,7 +134,12 @@ def test_ingest_score_filter_bucket_equals_local(tmp_path, bucket, dataset, chec
     # a rerun has nothing to do: the ledger in the bucket says every unit is done
     out = CliRunner().invoke(main, ["ingest", str(tmp_path / "r.yaml")]).output
     assert "already done" in out
-    assert "[already done]" in run("filter", f"{rem}/quality")  # the filter manifest in the bucket says so
+    # the filter manifest in the bucket says so, also to a node with another cache (new copies, new mtimes)
+    os.environ["CURATE_CACHE"], cache = str(tmp_path / "another-cache"), os.environ["CURATE_CACHE"]
+    try:
+        assert "[already done]" in run("filter", f"{rem}/quality")
+    finally:
+        os.environ["CURATE_CACHE"] = cache
     # --overwrite replaces the filter output: its own keys only
     from tests.s3.test_storage import _put
 
