@@ -85,15 +85,21 @@ def local_inputs(recipe: dict) -> tuple[dict, dict[str, str]]:
     return {**copy.deepcopy(recipe), "train": t}, {str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}
 
 
-def run_remote_training(recipe: dict, run_training, *, overwrite: bool = False, quiet: bool = False) -> dict:
-    """One process: ``run_training`` (the WVM loop) or the cnn-baseline's, both called as ``fn(recipe,
-    overwrite=, quiet=, out_dir=, on_checkpoint=)``, on local copies of the inputs, publishing to the
-    bucket (module docstring). Returns the run's summary."""
+def _check_validation(recipe: dict) -> None:
     t = recipe.get("train") or {}
-    cnn = _cnn(recipe)
-    if not cnn and int(train_config(recipe)["val_every"]) and is_remote(t.get("ingest_dir") or recipe["output"]):
+    if not _cnn(recipe) and int(train_config(recipe)["val_every"]) and is_remote(t.get("ingest_dir") or recipe["output"]):
         raise StageError("train.val_every reads the ingest folder's frames: with an object-store output set "
                          "train.ingest_dir to a local copy of it, or train.val_every: 0")
+
+
+def run_remote_training(recipe: dict, *, overwrite: bool = False, quiet: bool = False) -> dict:
+    """One process: the WVM loop (:func:`curate.stages.train.run_training`) or the cnn-baseline's, both
+    called as ``fn(recipe, overwrite=, quiet=, out_dir=, on_checkpoint=)``, on local copies of the inputs,
+    publishing to the bucket (module docstring). Returns the run's summary."""
+    from .train import run_training  # why local: a true cycle — train imports this module
+
+    _check_validation(recipe)
+    cnn = _cnn(recipe)
     fn = run_cnn_training if cnn else run_training
     local, where = local_inputs(recipe)
     if not is_remote(recipe["output"]):
@@ -120,10 +126,12 @@ def run_remote_group(recipe: dict, *, overwrite: bool = False, quiet: bool = Fal
     """``train.workers > 1`` with ``output: s3://…``: the driver claims the run's prefix (lock, ownership,
     ``--overwrite``) and holds it while the Ray Train ranks run :func:`run_remote_rank` — each in a folder
     of its own, as nodes share no folder — then returns the summary of the manifest rank 0 published."""
+    _check_validation(recipe)
     t = train_config(recipe)
     uri = join(recipe["output"], "train")
     scratch = scratch_for(uri)
     stage = SimpleNamespace(name="train", remote_out=uri, out_dir=scratch, guarded_paths=lambda: _guarded(recipe))
+    local_inputs(recipe)  # the copies on the driver's node, once: its ranks find them done
     with open_remote_output(stage, overwrite=overwrite, config_hash=train_config_hash(recipe),
                             owned=TRAIN_OUTPUTS) as claim:
         launch(recipe, t, scratch, int(t["workers"]), quiet, remote={"uri": uri, "prior": claim.prior_files})
@@ -177,16 +185,20 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
     sec = dict(pre.get(which) or {})
     if which == "vae":
         ing = sec.get("ingest_dir") or f"{out}/ingest"
-        sec["ingest_dir"] = [str(local_copy(u)) for u in ([ing] if isinstance(ing, str) else ing)]
-        inputs = [("ingest folder", u) for u in ([ing] if isinstance(ing, str) else ing)]
+        uris = [ing] if isinstance(ing, str) else list(ing)
+        copies = {u: str(local_copy(u)) for u in uris}
+        sec["ingest_dir"] = list(copies.values())
+        inputs = [("ingest folder", u) for u in uris]
     else:
         enc = sec.get("encode_dir") or f"{out}/pretrain/encode"
         if not isfile(f"{enc}/shards/index.json"):
             raise StageError(f"{enc}: no pretraining windows; run `curate pretrain video` (it encodes first) "
                              "or `curate fit`")
-        sec["encode_dir"] = str(local_copy(enc))
+        copies = {enc: str(local_copy(enc))}
         if sec.get("init_dir"):
-            sec["init_dir"] = str(local_copy(sec["init_dir"]))
+            copies[sec["init_dir"]] = str(local_copy(sec["init_dir"]))
+            sec["init_dir"] = copies[sec["init_dir"]]
+        sec["encode_dir"] = copies[enc]
         inputs = [("encode folder", enc)]
     pre[which] = sec
     uri, made = f"{out}/pretrain/{which}", root / "pretrain" / which
@@ -198,25 +210,15 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
                       overwrite=overwrite, config_hash=None, owned=run_files, guarded=inputs) as pub:
         summary = run_fn(local, overwrite=overwrite, quiet=quiet, on_checkpoint=pub.sync)
         if not summary.get("skipped"):
-            _name_bucket_inputs(made / "config.json", f"{out}/pretrain/_runs/{which}", [u for _, u in inputs])
+            # its provenance names the bucket's run and inputs, not this machine's scratch and cache
+            name_bucket_paths(made / "config.json", {str(root.resolve()): out, **{
+                str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}})
             publish_tree(made, uri, last=("config.json",))
     shutil.rmtree(root, ignore_errors=True)
     summary["out"] = uri
     if summary.get("plot"):
         summary["plot"] = f"{out}/pretrain/_runs/{which}/{Path(summary['plot']).name}"
     return summary
-
-
-def _name_bucket_inputs(config: Path, run_uri: str, input_uris: list[str]) -> None:
-    """A deliverable's provenance names the bucket's run and inputs, not this machine's scratch and cache."""
-    d = json.loads(config.read_text())
-    prov = d.get("provenance") or d.get("curate") or {}  # the VAE's block; the Wan DiT folder's
-    prov["run"] = run_uri
-    if "ingest" in prov:
-        prov["ingest"] = input_uris
-    if "encode" in prov:
-        prov["encode"] = input_uris[0]
-    config.write_text(json.dumps(d, indent=2, sort_keys=True))
 
 
 class Publisher:

@@ -332,7 +332,7 @@ def run_train(recipe: dict, overwrite: bool = False, quiet: bool = False) -> dic
         with _claim_output(recipe, out, overwrite) as claim:  # checked, locked, cleared once on the driver
             return _fit_ray(recipe, t, out, workers, quiet, claim)  # ranks copy bucket inputs themselves
     if remote_run(recipe):  # an s3://… output or input
-        return run_remote_training(recipe, run_training, overwrite=overwrite, quiet=quiet)
+        return run_remote_training(recipe, overwrite=overwrite, quiet=quiet)
     if model_config(recipe)["preset"] == "cnn-baseline":  # the no-world-model reference: its own loop
         return run_cnn_training(recipe, overwrite=overwrite, quiet=quiet)
     return run_training(recipe, overwrite=overwrite, quiet=quiet)

@@ -84,6 +84,7 @@ def test_pretrain_vae_to_a_bucket_resumes_after_sigkill(tmp_path, bucket):
     cfg = json.loads((dest / "config.json").read_text())
     assert cfg["spatial_compression"] == 8
     assert cfg["provenance"]["run"] == run and cfg["provenance"]["ingest"] == [f"{out}/ingest"]
+    assert not [v for v in cfg["provenance"].values() if isinstance(v, str) and v.startswith("/")], cfg["provenance"]
     # a rerun is a no-op; another configuration is refused; --overwrite replaces only the run's keys
     assert run_pretrain_vae(rem, quiet=True)["skipped"]
     other = copy.deepcopy(rem)
