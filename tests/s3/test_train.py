@@ -101,10 +101,26 @@ def _local_paths(x) -> list[str]:
     return [x] if isinstance(x, str) and x.startswith("/") else []
 
 
+def _trained_in_two_runs(r: dict, first: int, rem: str, tmp_path) -> tuple[Path, list[dict]]:
+    """``curate train`` of ``r`` (output ``rem``) stopped at the step-``first`` checkpoint, then run to the
+    end, resuming from the bucket: (the bucket's train folder downloaded, its log)."""
+    import fsspec.core
+
+    run_train({**r, "train": {**r["train"], "steps": first}}, quiet=True)
+    rep = run_train(r, quiet=True)
+    assert rep["steps"] == r["train"]["steps"] and rep["plot"] == f"{rem}/train/loss.png"
+    got_dir = download_tree(f"{rem}/train", tmp_path / "got")
+    m = json.loads((got_dir / "_manifest.json").read_text())
+    assert m["status"] == "done" and m["resumed_from_step"] == first
+    assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
+    fs, key = fsspec.core.url_to_fs(rem)
+    assert not [k for k in fs.find(key) if ".tmp-" in k]
+    return got_dir, read_log(got_dir / "log.jsonl")
+
+
 def test_cnn_baseline_trains_from_and_to_a_bucket(bucket, tmp_path):
     """The no-world-model reference reads a bucket's frame store and publishes its checkpoints there:
     the losses of a local run, resumed from the bucket's checkpoint, and it scores from the bucket."""
-    import fsspec.core
     import pyarrow.parquet as pq
 
     from curate.stage import StageError, run_stage
@@ -124,20 +140,11 @@ def test_cnn_baseline_trains_from_and_to_a_bucket(bucket, tmp_path):
     rem = f"{bucket}/runs/cnn"
     upload_tree(root / "ingest", f"{rem}/ingest")
     r = {**copy.deepcopy(ref), "output": rem}
-    run_train({**r, "train": {**r["train"], "steps": 3}}, quiet=True)  # stops at the step-3 checkpoint
-    rep = run_train(r, quiet=True)                                     # resumes from it, in the bucket
-    assert rep["steps"] == 6 and rep["plot"] == f"{rem}/train/loss.png"
-    got_dir = download_tree(f"{rem}/train", tmp_path / "got")
-    m = json.loads((got_dir / "_manifest.json").read_text())
-    assert m["status"] == "done" and m["resumed_from_step"] == 3
-    assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
-    got = read_log(got_dir / "log.jsonl")
+    got_dir, got = _trained_in_two_runs(r, 3, rem, tmp_path)
     assert [x["step"] for x in got] == list(range(1, 7))
     assert np.allclose([x["loss"] for x in got], [x["loss"] for x in want], rtol=1e-5, atol=1e-7)
     meta = json.loads((got_dir / "final" / "curate.json").read_text())
     assert meta["ingest_dir"] == f"{rem}/ingest" and not _local_paths(meta), meta
-    fs, key = fsspec.core.url_to_fs(rem)
-    assert not [k for k in fs.find(key) if ".tmp-" in k]
 
     srep = run_stage(ScoreStage(tmp_path / "quality", {**r, "score": {"checkpoint": f"{rem}/train/final",
                                                                       "ingest": str(root / "ingest")}}))
@@ -152,8 +159,6 @@ def test_two_ray_train_workers_train_to_a_bucket(encoded, bucket, tmp_path, ray_
     """train.workers 2 with the output and encode folder in a bucket: each rank works in a folder of
     its own and reads its node's cached copy of the encode folder; rank 0 publishes. A rerun with more
     steps resumes from the bucket's checkpoint and ends on the losses of a local two-worker run."""
-    import fsspec.core
-
     root, _ = encoded
     kw = dict(steps=4, checkpoint_every=2, workers=2, cpus_per_worker=1)
     ref = _recipe(encoded, str(tmp_path / "ref"), encode_dir=str(root / "encode"), **kw)
@@ -163,17 +168,8 @@ def test_two_ray_train_workers_train_to_a_bucket(encoded, bucket, tmp_path, ray_
     rem = f"{bucket}/runs/dp"
     upload_tree(root / "encode", f"{rem}/encode")
     r = _recipe(encoded, rem, **kw)
-    run_train({**r, "train": {**r["train"], "steps": 2}}, quiet=True)
-    rep = run_train(r, quiet=True)
-    assert rep["steps"] == 4 and rep["plot"] == f"{rem}/train/loss.png"
-    got_dir = download_tree(f"{rem}/train", tmp_path / "got")
-    m = json.loads((got_dir / "_manifest.json").read_text())
-    assert m["status"] == "done" and m["resumed_from_step"] == 2
-    assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
-    got = read_log(got_dir / "log.jsonl")
+    got_dir, got = _trained_in_two_runs(r, 2, rem, tmp_path)
     assert [x["samples"] for x in got] == [x["samples"] for x in want] == [8, 16, 24, 32]
     for k in ("loss", "value_loss", "grad_norm", "lr"):
         assert np.allclose([x[k] for x in got], [x[k] for x in want], rtol=1e-5, atol=1e-7), k
     assert not _local_paths(json.loads((got_dir / "final" / "curate.json").read_text())["encode_dir"])
-    fs, key = fsspec.core.url_to_fs(rem)
-    assert not [k for k in fs.find(key) if ".tmp-" in k]
