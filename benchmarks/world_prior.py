@@ -111,8 +111,7 @@ def column_sections(col: str, seed: int, out: Path) -> tuple[dict, dict, dict]:
         return ({"preset": "cnn-baseline", "text": model["text"]},
                 {"steps": CNN_STEPS, "batch_size": 16, "lr": 1e-3, "warmup_steps": 100, "checkpoint_every": 500,
                  "threads": 2, "weight_decay": 1e-4, "ema_decay": 0.999},
-                {k: encode[k] for k in ("rewind_ratio", "plateau_ratio")} | (
-                    {"slow_ratio": ENCODE_OVERRIDES["slow_ratio"]} if "slow_ratio" in ENCODE_OVERRIDES else {}))
+                {k: encode[k] for k in ("rewind_ratio", "plateau_ratio")})
     encode = {**encode, **ENCODE_OVERRIDES}
     if col == "wvm-demo":
         return model, train, encode
@@ -374,8 +373,6 @@ def main(argv=None) -> int:
     ap.add_argument("--wvm-steps", type=int, default=None, help=f"WVM steps (default {WVM_STEPS})")
     ap.add_argument("--vae-steps", type=int, default=VAE_STEPS, help="curate pretrain vae steps")
     ap.add_argument("--video-steps", type=int, default=VIDEO_STEPS, help="curate pretrain video steps")
-    ap.add_argument("--slow-ratio", type=float, default=None,
-                    help="encode.slow_ratio of the value windows (half-speed windows; the cnn samples them too)")
     ap.add_argument("--vae-motion-weight", type=float, default=None,
                     help="the domain VAE's motion_weight (0 = plain reconstruction; default own_data.yaml's)")
     ap.add_argument("--pretrain-seed", type=int, default=None,
@@ -400,10 +397,8 @@ def main(argv=None) -> int:
         if data_res != {RES}:
             ap.error(f"--res {RES} but {pools} was rendered at {sorted(data_res)} px")
     suffix = f"_r{RES}" if RES != 64 else ""
-    if a.slow_ratio:  # before the window-density suffixes: base_setting keeps it (the cnn samples them too)
-        ENCODE_OVERRIDES["slow_ratio"], suffix = a.slow_ratio, suffix + f"_sl{round(100 * a.slow_ratio)}"
     if a.window_stride:
-        ENCODE_OVERRIDES["window_stride"], suffix = a.window_stride, suffix + f"_w{a.window_stride}"
+        ENCODE_OVERRIDES["window_stride"], suffix = a.window_stride, f"_w{a.window_stride}"
     if a.copies:
         ENCODE_OVERRIDES["copies"], suffix = a.copies, suffix + f"_c{a.copies}"
     CNN_STEPS, WVM_STEPS = a.cnn_steps or CNN_STEPS, a.wvm_steps or WVM_STEPS

@@ -172,8 +172,6 @@ class EncodeStage(Stage):
         enc.pop("purpose")
         if int(enc["copies"]) == 1:  # no augmented pass: the windows (and the hash of earlier outputs) as before
             enc.pop("copies"), enc.pop("shift")
-        if not float(enc.get("slow_ratio") or 0):  # likewise without slow windows
-            enc.pop("slow_ratio", None)
         cfg = {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
                "resolution": list(self.recipe.get("resolution", [])), "ingest_config_hash": ingest_hash}
         sel = selection_config(self.recipe, self.enc["purpose"])  # None (the default) keeps old hashes
@@ -344,7 +342,7 @@ class EncodeWorker(Worker):
                     for c in range(int(enc["copies"])):  # copy 0: as recorded; then augmented passes
                         shift = copy_shift(st.seed, key, c, int(enc["shift"]))
                         pats = [choose_pattern(window_pattern_rng(st.seed, key, a, c), float(enc["rewind_ratio"]),
-                                               float(enc["plateau_ratio"]), float(enc["slow_ratio"])) for a in anchors]
+                                               float(enc["plateau_ratio"])) for a in anchors]
                         clips, values = window_clips(T, progress, anchors, pats, H)
                         cur, fut = encode_windows(self.vae, shift_frames(frames, *shift), anchors, pats,
                                                   enc["vae_mode"], batch_size=int(enc["batch_size"]),

@@ -238,7 +238,7 @@ def pretrain_encode_recipe(recipe: dict) -> dict:
     r = copy.deepcopy(recipe)
     enc = dict(r.get("encode") or {})
     enc.update(purpose="pretrain", rewind_ratio=float(c["rewind_ratio"]), plateau_ratio=float(c["plateau_ratio"]),
-               slow_ratio=0.0, pools=list(c["pools"]), enabled=True)
+               pools=list(c["pools"]), enabled=True)
     if c["window_stride"]:
         enc["window_stride"] = int(c["window_stride"])
     r["encode"] = enc

@@ -36,7 +36,7 @@ from ..framestore import decode_frames, iter_samples
 from ..manifest import config_digest
 from ..recipe import setting
 from ..stage import StageError
-from ..value.augment import choose_pattern, slow_clip
+from ..value.augment import choose_pattern
 from .ema import WeightEMA
 from .encode import encode_config, encoder_config, episode_progress, progress_labels_path, read_progress_labels
 from .train_config import TRAIN_OUTPUTS, model_config, seed_step, set_lr, train_config, train_out_dir
@@ -101,14 +101,13 @@ def _config_hash(recipe: dict) -> str:
     t = {k: v for k, v in train_config(recipe).items()
          if k not in ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "threads", "compile")}
     blob = {"train": t, "model": model_config(recipe), "seed": setting(recipe, "seed"),
-            "encode": {k: (recipe.get("encode") or {}).get(k) for k in ("rewind_ratio", "plateau_ratio", "pools")
-                       + (("slow_ratio",) if (recipe.get("encode") or {}).get("slow_ratio") else ())},
+            "encode": {k: (recipe.get("encode") or {}).get(k) for k in ("rewind_ratio", "plateau_ratio", "pools")},
             "text": {k: (recipe.get("model") or {}).get(k) for k in ("text", "text_path", "text_seed")}}
     return config_digest(blob)
 
 
 def sample_batch(episodes: list[dict], rng: np.random.Generator, B: int, L: int, rewind: float,
-                 plateau: float, slow: float = 0.0) -> tuple[np.ndarray, np.ndarray, list[str]]:
+                 plateau: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """B training windows → (frames uint8 [B, L, R, R, 3], targets [B, L], task keys)."""
     fr, tg, keys = [], [], []
     for _ in range(B):
@@ -116,17 +115,13 @@ def sample_batch(episodes: list[dict], rng: np.random.Generator, B: int, L: int,
         T = len(e["frames"])
         s = int(rng.integers(max(T - L, 0) + 1))
         idx = np.clip(np.arange(s, s + L), 0, T - 1)
-        pat = choose_pattern(rng, rewind, plateau, slow)
-        target = e["progress"][idx] if pat != "slow" else None
+        pat = choose_pattern(rng, rewind, plateau)
         if pat == "descending":
-            idx, target = idx[::-1], target[::-1]
+            idx = idx[::-1]
         elif pat == "plateau":
             idx = np.full(L, idx[int(rng.integers(L))])
-            target = e["progress"][idx]
-        elif pat == "slow":  # the L frames up to the window's last one at half speed
-            idx, target = slow_clip(int(idx[-1]), T, e["progress"], h=L - 1, length=L)
         fr.append(e["frames"][idx])
-        tg.append(target)
+        tg.append(e["progress"][idx])
         keys.append(e["task_key"])
     return np.stack(fr), np.stack(tg).astype(np.float32), keys
 
@@ -212,7 +207,6 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim, out: Path, on_checkpoint
         files=claim.prior_files, resumed_from_step=step, load_s=round(time.monotonic() - t_load, 2)))
     B, L, total = int(t_cfg["batch_size"]), int(cfg.context), int(t_cfg["steps"])
     rewind, plateau = float(setting(recipe, "encode.rewind_ratio")), float(setting(recipe, "encode.plateau_ratio"))
-    slow = float(setting(recipe, "encode.slow_ratio"))
     gen = torch.Generator()
     flog = open(out / "log.jsonl", "a")
     t0, last_print, step0 = time.monotonic(), 0.0, step
@@ -239,7 +233,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim, out: Path, on_checkpoint
         while step < total:
             lr = set_lr(opt, step, t_cfg, total)
             seed_step(gen, seed, "cnn", step)
-            fr, tg, keys = sample_batch(episodes, rng, B, L, rewind, plateau, slow)
+            fr, tg, keys = sample_batch(episodes, rng, B, L, rewind, plateau)
             x = torch.from_numpy(fr).permute(0, 1, 4, 2, 3).float()
             x = _shift(x, int(cfg.shift), gen).permute(0, 1, 3, 4, 2)  # float 0..255 [B, L, R, R, 3]
             text, lens = pad_embeddings([table[k] for k in keys], cfg.text_len)

@@ -8,15 +8,10 @@ A training window is one of three temporal patterns, chosen before VAE encoding:
 * ``descending`` — the clip played backwards, o[t+h] … o[t-h], with the values reversed
                    too: prefix v[t+h], chunk v[t+h-1] … v[t]; the future latents continue the
                    backward motion, so the video loss stays consistent.
-* ``slow``       — the clip at half speed around the anchor (frame t + k/2, each frame shown
-                   twice), with the values at those times (interpolated): progress is a function
-                   of the state, not of how fast the robot moves (not in the paper).
 
 ``rewind_ratio`` is the probability that a window is rewound at all, and
 ``plateau_ratio`` the probability that a rewound window is a plateau rather than a
-descent (paper: 0.5 and 0.1 ⇒ 50 % rising, 45 % descending, 5 % plateau). ``slow_ratio``
-(default 0) is the probability that a window is a ``slow`` one, drawn first; 0 draws nothing, so
-the other patterns are those of a recipe without it.
+descent (paper: 0.5 and 0.1 ⇒ 50 % rising, 45 % descending, 5 % plateau).
 
 :func:`shift_frames` is the one image augmentation (not in the paper): an augmented copy of an
 episode is translated by a few pixels before encoding, so that a value model trained on a few
@@ -29,13 +24,10 @@ import numpy as np
 
 from .windows import H
 
-PATTERNS = ("rising", "plateau", "descending", "slow")
+PATTERNS = ("rising", "plateau", "descending")
 
 
-def choose_pattern(rng: np.random.Generator, rewind_ratio: float = 0.5, plateau_ratio: float = 0.1,
-                   slow_ratio: float = 0.0) -> str:
-    if slow_ratio > 0 and rng.random() < slow_ratio:
-        return "slow"
+def choose_pattern(rng: np.random.Generator, rewind_ratio: float = 0.5, plateau_ratio: float = 0.1) -> str:
     if rng.random() >= rewind_ratio:
         return "rising"
     return "plateau" if rng.random() < plateau_ratio else "descending"
@@ -54,24 +46,7 @@ def rewound_clip(t: int, T: int, progress: np.ndarray, pattern: str, h: int = H)
         return np.full(2 * h + 1, a), np.full(h + 1, progress[a], np.float32)
     if pattern == "descending":
         return idx[::-1].copy(), v[::-1][: h + 1].copy()
-    if pattern == "slow":
-        return slow_clip(t, T, progress, h)
     raise ValueError(f"unknown rewind pattern {pattern!r}")
-
-
-def slow_clip(t: int, T: int, progress: np.ndarray, h: int = H, speed: float = 0.5,
-              length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """A window at ``speed`` × real time, ending its chunk at the anchor: times t + (k - h) · speed for
-    k = 0 … ``length`` - 1 (default 2h + 1) → (frame indices: the nearest earlier frame, clamped;
-    values at those times, linearly interpolated, 0 before the first frame; the first h + 1 of them
-    for the default length)."""
-    n = 2 * h + 1 if length is None else int(length)
-    times = t + (np.arange(n) - h) * speed
-    idx = np.clip(np.floor(times + 1e-9).astype(np.int64), 0, T - 1)
-    prog = np.asarray(progress, np.float32)
-    v = np.interp(np.clip(times, 0, T - 1), np.arange(T), prog).astype(np.float32)
-    v[times < 0] = 0.0
-    return idx, v[: h + 1] if length is None else v
 
 
 def shift_frames(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:

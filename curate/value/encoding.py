@@ -2,7 +2,7 @@
 ``curate score`` (on-the-fly encoding): both MUST call :func:`encode_windows` so a model sees
 the same latents at training and at scoring time.
 
-A value window anchored at frame ``t`` (pattern ``rising`` / ``plateau`` / ``descending`` / ``slow``,
+A value window anchored at frame ``t`` (pattern ``rising`` / ``plateau`` / ``descending``,
 see :mod:`curate.value.augment`) is the 2h+1 = 9 frame clip ``o[t-h] ‖ o[t-h+1..t] ‖ o[t+1..t+h]``
 (edges clamped). The causal VAE (first frame alone, then groups of 4) turns it into three
 latent frames: prefix (discarded), **current** and **future**.
@@ -19,7 +19,7 @@ Two modes, selected by ``mode`` (recipe ``encode.vae_mode``):
   latent of anchor ``t0+4j`` and ``2+j`` its future. Its first window is bit-identical to
   window mode; later windows see the whole causal history instead of a single prefix frame,
   so their latents differ (the VAE's causal convs carry 2 frames per layer between chunks).
-  Plateau and slow windows (frames repeated) and singleton phases fall back to window mode.
+  Plateau windows (one frame repeated) and singleton phases fall back to window mode.
   Cost: ~T frames per phase instead of 9 per window (see ``benchmarks/encode_vae_cost.py``).
 
 Both modes are deterministic; scoring must use the mode recorded with the encoder
@@ -103,7 +103,7 @@ def encode_windows(vae, frames: np.ndarray, anchors: Sequence[int], patterns: Se
     else:
         groups: dict[tuple[str, int], list[int]] = {}
         for i, (t, p) in enumerate(zip(anchors, patterns)):
-            if p in ("plateau", "slow"):
+            if p == "plateau":
                 single.append(i)
                 continue
             td = t if p == "rising" else T - 1 - t  # descending = rising on the reversed episode
@@ -148,7 +148,7 @@ def vae_frames_cost(T: int, anchors: Sequence[int], patterns: Sequence[str] | No
     groups: dict = {}
     n = 0
     for t, p in zip(anchors, patterns):
-        if p in ("plateau", "slow"):
+        if p == "plateau":
             n += per_window
             continue
         td = t if p == "rising" else T - 1 - t

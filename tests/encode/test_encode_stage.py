@@ -67,38 +67,6 @@ def test_values_patterns_deterministic(encoded):
     assert {"rising", "descending"} <= pats
 
 
-def test_slow_windows_are_encoded_at_half_speed(tmp_path, ray_local):
-    """encode.slow_ratio: the windows it draws are the half-speed clips of rewound_clip, values and
-    latents included (the same latents as encoding that clip directly)."""
-    from curate.textstore import load_vae
-    from curate.value.augment import choose_pattern, rewound_clip
-    from curate.value.encoding import to_vae_input
-
-    root = make_tiny_ingest(tmp_path)
-    r, rep = encode_tiny(root, slow_ratio=0.6)
-    assert rep.exit_code == 0, rep.line()
-    vae = load_vae(root / "encode" / "vae")[0]
-    samples = _all(root)
-    slow = [s for s in samples if s["meta"]["pattern"] == "slow"]
-    assert slow and len(slow) < len(samples)
-    for s in samples:
-        m = s["meta"]
-        assert m["pattern"] == choose_pattern(window_pattern_rng(0, m["episode_key"], m["anchor"]), 0.5, 0.1, 0.6)
-    s = slow[0]
-    m = s["meta"]
-    prog = np.arange(m["T"]) / (m["T"] - 1)
-    idx, v = rewound_clip(m["anchor"], m["T"], prog, "slow")
-    assert m["clip"] == idx.tolist() and np.allclose(s["values"].numpy(), v, atol=1e-6)
-    assert len(set(m["clip"])) < len(m["clip"])  # frames repeated
-    from curate.framestore import decode_frames, iter_samples
-
-    frames = next(decode_frames(x["frames.safetensors"]) for sh in sorted((root / "ingest" / "frames").glob("*.tar"))
-                  for x in iter_samples(sh) if x["__key__"] == m["episode_key"])
-    with torch.no_grad():
-        lat = vae.encode(to_vae_input(frames, idx[None])).float()[0]
-    assert torch.allclose(s["cur"].float(), lat[:, 1:2], atol=1e-2)
-
-
 def test_text_table_and_saved_encoders(encoded):
     from curate.models.text import TextEncoder, TEXT_PRESETS
     from curate.textstore import load_text_encoder, load_vae, read_table

@@ -68,29 +68,6 @@ def test_rewind_patterns():
     assert set(idx.tolist()) == {6} and np.ptp(v) == 0 and v[0] == pytest.approx(prog[6])
 
 
-def test_slow_pattern_half_speed_with_interpolated_values():
-    T = 12
-    prog = np.arange(T) / (T - 1)
-    idx, v = rewound_clip(6, T, prog, "slow")
-    assert idx.tolist() == [4, 4, 5, 5, 6, 6, 7, 7, 8]            # each frame twice, the chunk ends at t
-    assert v.tolist() == pytest.approx([4 / 11, 4.5 / 11, 5 / 11, 5.5 / 11, 6 / 11])
-    idx, v = rewound_clip(1, T, prog, "slow")                     # before the first frame: frame 0, value 0
-    assert idx.tolist()[:3] == [0, 0, 0] and v.tolist()[:3] == [0.0, 0.0, 0.0] and v[-1] == pytest.approx(prog[1])
-    from curate.value.augment import slow_clip
-
-    idx, v = slow_clip(7, T, prog, h=7, length=8)                  # the cnn-baseline's 8 frames up to 7
-    assert idx.tolist() == [3, 4, 4, 5, 5, 6, 6, 7] and v[-1] == pytest.approx(prog[7]) and np.all(np.diff(v) > 0)
-
-
-def test_slow_ratio_zero_draws_as_before():
-    a, b = np.random.default_rng(3), np.random.default_rng(3)
-    assert [choose_pattern(a, 0.5, 0.1) for _ in range(200)] == [choose_pattern(b, 0.5, 0.1, 0.0) for _ in range(200)]
-    rng = np.random.default_rng(0)
-    pats = [choose_pattern(rng, 0.5, 0.1, 0.25) for _ in range(20000)]
-    assert pats.count("slow") / len(pats) == pytest.approx(0.25, abs=0.02)
-    assert pats.count("rising") / len(pats) == pytest.approx(0.75 * 0.5, abs=0.02)
-
-
 def test_pattern_ratios():
     rng = np.random.default_rng(0)
     pats = [choose_pattern(rng, 0.5, 0.1) for _ in range(20000)]
