@@ -168,7 +168,7 @@ def test_kill_and_rerun(tmp_path, ray_local, ingested, checkpoint, scored):
                          stderr=subprocess.PIPE)
     ledger = out / "quality" / "_ledger"
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 90 and p.poll() is None:
+    while time.monotonic() - t0 < 300 and p.poll() is None:  # a loaded box starts Ray slowly: it breaks when 2 are done
         if ledger.is_dir() and len(list(ledger.glob("*.json"))) >= 2:
             break
         time.sleep(0.05)
