@@ -37,10 +37,11 @@ Data parallel: ``train.workers > 1`` runs the same loop in ``ray.train.torch.Tor
 workers (gloo on CPU, NCCL on GPU); each rank reads every ``world``-th sample of the same
 global stream and gradients are all-reduced (averaged) before each optimizer step; rank 0
 logs and checkpoints into the output folder (a local one must be shared storage on a
-multi-node cluster; with ``output: s3://…`` the nodes share nothing: :mod:`.remote_run`). ``train.strategy: fsdp`` shards parameters, gradients and optimizer
-state instead (FSDP2, one unit per MoT layer: :mod:`curate.stages.fsdp`), the same update
-and the same checkpoint format; with activation checkpointing (``model.grad_checkpointing``)
-that is how the paper-size model trains on GPUs.
+multi-node cluster; with ``output: s3://…`` the nodes share nothing: :mod:`.remote_run`).
+``train.strategy: fsdp`` shards parameters, gradients and optimizer state instead (FSDP2, one
+unit per MoT layer: :mod:`curate.stages.fsdp`), the same update and the same checkpoint format;
+with activation checkpointing (``model.grad_checkpointing``) that is how the paper-size model
+trains on GPUs.
 """
 from __future__ import annotations
 
