@@ -47,14 +47,33 @@ def _cnn(recipe: dict) -> bool:
     return model_config(recipe)["preset"] == "cnn-baseline"
 
 
-def _ingest_uri(recipe: dict) -> str:
-    """The frame store the cnn-baseline trains on: ``train.ingest_dir`` or <output>/ingest."""
-    return str((recipe.get("train") or {}).get("ingest_dir") or join(recipe["output"], "ingest"))
+def _inputs(recipe: dict) -> tuple[str, list[str]]:
+    """(what, URIs or paths) a training run reads: the encode folders, or the frame store the
+    cnn-baseline trains on (``train.ingest_dir`` or <output>/ingest)."""
+    if _cnn(recipe):
+        return "ingest folder", [str((recipe.get("train") or {}).get("ingest_dir") or join(recipe["output"], "ingest"))]
+    return "encode folder", encode_uris(recipe)
+
+
+def _guarded(recipe: dict) -> list[tuple[str, str]]:
+    what, uris = _inputs(recipe)
+    return [(what, u) for u in uris]
+
+
+def _published_plot(summary: dict, uri: str) -> dict:
+    """The summary naming the plot published under ``uri`` (the local scratch folder is gone)."""
+    if summary.get("plot"):
+        summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
+    return summary
 
 
 def remote_run(recipe: dict) -> bool:
-    ins = [_ingest_uri(recipe)] if _cnn(recipe) else encode_uris(recipe)
-    return is_remote(recipe.get("output")) or any(is_remote(u) for u in ins)
+    return is_remote(recipe.get("output")) or any(is_remote(u) for u in _inputs(recipe)[1])
+
+
+def _run_stage(name: str, uri: str, scratch: Path, guarded: list) -> SimpleNamespace:
+    """What :func:`curate.bucket.open_remote_output` and :class:`Publisher` read of a stage."""
+    return SimpleNamespace(name=name, remote_out=uri, out_dir=scratch, guarded_paths=lambda: guarded)
 
 
 @contextlib.contextmanager
@@ -64,7 +83,7 @@ def mirrored_run(name: str, uri: str, scratch: Path, *, overwrite: bool, config_
     the earlier run's files are fetched first; call the yielded Publisher's ``sync`` at each checkpoint.
     The last sync happens when the block ends without an exception. ``config_hash`` None: the run checks
     its configuration itself (against the fetched manifest)."""
-    stage = SimpleNamespace(name=name, remote_out=uri, out_dir=scratch, guarded_paths=lambda: guarded)
+    stage = _run_stage(name, uri, scratch, guarded)
     with open_remote_output(stage, overwrite=overwrite, config_hash=config_hash, owned=owned) as claim:
         pub = Publisher(stage, claim.prior_files)
         pub.fetch()
@@ -75,14 +94,18 @@ def mirrored_run(name: str, uri: str, scratch: Path, *, overwrite: bool, config_
 def local_inputs(recipe: dict) -> tuple[dict, dict[str, str]]:
     """The recipe with its training inputs in a bucket (the encode folders; the cnn-baseline's frame
     store) replaced by this machine's cached copies, and {copy: URI} of those copies."""
-    cnn = _cnn(recipe)
-    uris = [_ingest_uri(recipe)] if cnn else encode_uris(recipe)
+    what, uris = _inputs(recipe)
     if not any(is_remote(u) for u in uris):
         return recipe, {}
     copies = {u: str(local_copy(u)) for u in uris}
-    t = {**(recipe.get("train") or {}),
-         ("ingest_dir" if cnn else "encode_dir"): copies[uris[0]] if len(uris) == 1 else list(copies.values())}
-    return {**copy.deepcopy(recipe), "train": t}, {str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}
+    t = {**(recipe.get("train") or {}), ("ingest_dir" if what == "ingest folder" else "encode_dir"):
+         copies[uris[0]] if len(uris) == 1 else list(copies.values())}
+    return {**copy.deepcopy(recipe), "train": t}, _copies_to_uris(copies)
+
+
+def _copies_to_uris(copies: dict[str, str]) -> dict[str, str]:
+    """{URI: its cached copy} → {resolved copy: URI} (what :func:`name_bucket_paths` renames), URIs only."""
+    return {str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}
 
 
 def _check_validation(recipe: dict) -> None:
@@ -111,15 +134,7 @@ def run_remote_training(recipe: dict, *, overwrite: bool = False, quiet: bool = 
                       guarded=_guarded(recipe)) as pub:
         summary = fn(local, overwrite=False, quiet=quiet, out_dir=scratch, on_checkpoint=pub.sync)
         name_bucket_paths(scratch / "final" / "curate.json", {str(scratch.resolve()): uri, **where})
-    if summary.get("plot"):  # the scratch folder is gone: name the published plot
-        summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
-    return summary
-
-
-def _guarded(recipe: dict) -> list[tuple[str, str]]:
-    if _cnn(recipe):
-        return [("ingest folder", _ingest_uri(recipe))]
-    return [("encode folder", u) for u in encode_uris(recipe)]
+    return _published_plot(summary, uri)
 
 
 def run_remote_group(recipe: dict, *, overwrite: bool = False, quiet: bool = False) -> dict:
@@ -130,15 +145,12 @@ def run_remote_group(recipe: dict, *, overwrite: bool = False, quiet: bool = Fal
     t = train_config(recipe)
     uri = join(recipe["output"], "train")
     scratch = scratch_for(uri)
-    stage = SimpleNamespace(name="train", remote_out=uri, out_dir=scratch, guarded_paths=lambda: _guarded(recipe))
+    stage = _run_stage("train", uri, scratch, _guarded(recipe))
     local_inputs(recipe)  # the copies on the driver's node, once: its ranks find them done
     with open_remote_output(stage, overwrite=overwrite, config_hash=train_config_hash(recipe),
                             owned=TRAIN_OUTPUTS) as claim:
         launch(recipe, t, scratch, int(t["workers"]), quiet, remote={"uri": uri, "prior": claim.prior_files})
-    summary = dict((read_json(f"{uri}/{MANIFEST}") or {}).get("summary") or {})
-    if summary.get("plot"):
-        summary["plot"] = f"{uri}/{Path(summary['plot']).name}"
-    return summary
+    return _published_plot(dict((read_json(f"{uri}/{MANIFEST}") or {}).get("summary") or {}), uri)
 
 
 def run_remote_rank(recipe: dict, where: dict[str, str], remote: dict, rank: int, world: int, quiet: bool) -> None:
@@ -152,7 +164,7 @@ def run_remote_rank(recipe: dict, where: dict[str, str], remote: dict, rank: int
     folder = rank_scratch(uri, rank)
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
-    pub = Publisher(SimpleNamespace(name="train", remote_out=uri, out_dir=folder), remote["prior"])
+    pub = Publisher(_run_stage("train", uri, folder, []), remote["prior"])
     try:
         pub.fetch()
         run_training(recipe, quiet=quiet, rank=rank, world=world, out_dir=folder,
@@ -188,7 +200,7 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
         uris = [ing] if isinstance(ing, str) else list(ing)
         copies = {u: str(local_copy(u)) for u in uris}
         sec["ingest_dir"] = list(copies.values())
-        inputs = [("ingest folder", u) for u in uris]
+        inputs = [("ingest folder", u) for u in copies]
     else:
         enc = sec.get("encode_dir") or f"{out}/pretrain/encode"
         if not isfile(f"{enc}/shards/index.json"):
@@ -211,14 +223,11 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
         summary = run_fn(local, overwrite=overwrite, quiet=quiet, on_checkpoint=pub.sync)
         if not summary.get("skipped"):
             # its provenance names the bucket's run and inputs, not this machine's scratch and cache
-            name_bucket_paths(made / "config.json", {str(root.resolve()): out, **{
-                str(Path(c).resolve()): u for u, c in copies.items() if is_remote(u)}})
+            name_bucket_paths(made / "config.json", {str(root.resolve()): out, **_copies_to_uris(copies)})
             publish_tree(made, uri, last=("config.json",))
     shutil.rmtree(root, ignore_errors=True)
     summary["out"] = uri
-    if summary.get("plot"):
-        summary["plot"] = f"{out}/pretrain/_runs/{which}/{Path(summary['plot']).name}"
-    return summary
+    return _published_plot(summary, f"{out}/pretrain/_runs/{which}")
 
 
 class Publisher:
