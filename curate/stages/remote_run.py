@@ -78,14 +78,15 @@ def _run_stage(name: str, uri: str, scratch: Path, guarded: list) -> SimpleNames
 
 @contextlib.contextmanager
 def mirrored_run(name: str, uri: str, scratch: Path, *, overwrite: bool, config_hash: str | None,
-                 owned: tuple[str, ...], guarded: list) -> Iterator["Publisher"]:
+                 owned: tuple[str, ...], guarded: list, where: dict[str, str]) -> Iterator["Publisher"]:
     """Claim the bucket prefix ``uri`` for the run ``name`` and mirror the local folder ``scratch`` to it:
     the earlier run's files are fetched first; call the yielded Publisher's ``sync`` at each checkpoint.
     The last sync happens when the block ends without an exception. ``config_hash`` None: the run checks
-    its configuration itself (against the fetched manifest)."""
+    its configuration itself (against the fetched manifest). ``where``: {local folder: URI}, the paths
+    the published manifest names by their URIs."""
     stage = _run_stage(name, uri, scratch, guarded)
     with open_remote_output(stage, overwrite=overwrite, config_hash=config_hash, owned=owned) as claim:
-        pub = Publisher(stage, claim.prior_files)
+        pub = Publisher(stage, claim.prior_files, where)
         pub.fetch()
         yield pub
         pub.sync()
@@ -130,10 +131,11 @@ def run_remote_training(recipe: dict, *, overwrite: bool = False, quiet: bool = 
     uri = join(recipe["output"], "train")
     scratch = scratch_for(uri)
     chash = cnn_config_hash(local) if cnn else train_config_hash(local)
+    where = {str(scratch.resolve()): uri, **where}
     with mirrored_run("train", uri, scratch, overwrite=overwrite, config_hash=chash, owned=TRAIN_OUTPUTS,
-                      guarded=_guarded(recipe)) as pub:
+                      guarded=_guarded(recipe), where=where) as pub:
         summary = fn(local, overwrite=False, quiet=quiet, out_dir=scratch, on_checkpoint=pub.sync)
-        name_bucket_paths(scratch / "final" / "curate.json", {str(scratch.resolve()): uri, **where})
+        name_bucket_paths(scratch / "final" / "curate.json", where)
     return _published_plot(summary, uri)
 
 
@@ -164,13 +166,14 @@ def run_remote_rank(recipe: dict, where: dict[str, str], remote: dict, rank: int
     folder = rank_scratch(uri, rank)
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
-    pub = Publisher(_run_stage("train", uri, folder, []), remote["prior"])
+    where = {str(folder.resolve()): uri, **where}
+    pub = Publisher(_run_stage("train", uri, folder, []), remote["prior"], where)
     try:
         pub.fetch()
         run_training(recipe, quiet=quiet, rank=rank, world=world, out_dir=folder,
                      on_checkpoint=pub.sync if rank == 0 else None)
         if rank == 0:
-            name_bucket_paths(folder / "final" / "curate.json", {str(folder.resolve()): uri, **where})
+            name_bucket_paths(folder / "final" / "curate.json", where)
             pub.sync()
     finally:
         shutil.rmtree(folder, ignore_errors=True)
@@ -218,12 +221,13 @@ def run_remote_pretrain(recipe: dict, which: str, run_fn: Callable[..., dict], r
     if not overwrite and isfile(f"{uri}/config.json"):  # lets the run see it is done (or replace it)
         made.parent.mkdir(parents=True, exist_ok=True)
         shutil.copytree(local_copy(uri), made, copy_function=shutil.copyfile)  # writable: not the cache's mode
+    where = {str(root.resolve()): out, **_copies_to_uris(copies)}
     with mirrored_run(f"pretrain-{which}", f"{out}/pretrain/_runs/{which}", root / "pretrain" / "_runs" / which,
-                      overwrite=overwrite, config_hash=None, owned=run_files, guarded=inputs) as pub:
+                      overwrite=overwrite, config_hash=None, owned=run_files, guarded=inputs, where=where) as pub:
         summary = run_fn(local, overwrite=overwrite, quiet=quiet, on_checkpoint=pub.sync)
         if not summary.get("skipped"):
             # its provenance names the bucket's run and inputs, not this machine's scratch and cache
-            name_bucket_paths(made / "config.json", {str(root.resolve()): out, **_copies_to_uris(copies)})
+            name_bucket_paths(made / "config.json", where)
             publish_tree(made, uri, last=("config.json",))
     shutil.rmtree(root, ignore_errors=True)
     summary["out"] = uri
@@ -234,10 +238,11 @@ class Publisher:
     """Mirrors the local run folder (``stage.out_dir``) to the bucket (``stage.remote_out``): changed
     files up (:func:`curate.bucket.publish_changed`, in path order, so a checkpoint's files go before the
     ``latest.json`` that names it), keys of files gone locally (pruned checkpoints) deleted — only keys this
-    run or the earlier one listed — and the manifest last, listing what the bucket holds."""
+    run or the earlier one listed — and the manifest last, listing what the bucket holds and naming the
+    local folders of ``where`` ({folder: URI}: the scratch, the cached copies) by their URIs."""
 
-    def __init__(self, stage, prior: list[str]):
-        self.stage = stage
+    def __init__(self, stage, prior: list[str], where: dict[str, str]):
+        self.stage, self.where = stage, where
         self.ours = set(prior)  # keys the bucket's manifest lists (ours to replace or delete)
         self.sent: dict[str, tuple[int, int]] = {}
 
@@ -258,7 +263,7 @@ class Publisher:
         gone = sorted(r for r in self.ours - set(self.sent) if r != MANIFEST)
         remove(self.stage.remote_out, gone)
         self.ours -= set(gone)
-        m = json.loads((Path(self.stage.out_dir) / MANIFEST).read_text())
+        m = rename_paths(json.loads((Path(self.stage.out_dir) / MANIFEST).read_text()), self.where)
         m["files"] = sorted(self.ours | {MANIFEST})  # what the bucket holds of this run (running or done)
         with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
             json.dump(m, f, indent=2, sort_keys=True)

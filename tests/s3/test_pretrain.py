@@ -76,6 +76,7 @@ def test_pretrain_vae_to_a_bucket_resumes_after_sigkill(tmp_path, bucket):
     m = json.loads((got / "_manifest.json").read_text())
     assert m["status"] == "done" and m["resumed_from_step"] == 2
     assert sorted(m["files"]) == _keys(run)  # the bucket holds exactly what the manifest lists
+    assert m["inputs"]["ingest"] == [f"{out}/ingest"], m["inputs"]  # not this machine's cached copy
     assert not [k for k in _keys(out) if ".tmp-" in k]
     dest = download_tree(f"{out}/pretrain/vae", tmp_path / "vae")
     a = load_file(str(tmp_path / "ref" / "pretrain" / "vae" / "model.safetensors"))

@@ -67,6 +67,7 @@ def test_train_to_a_bucket_resumes_after_sigkill(encoded, bucket, tmp_path):
     m = json.loads((got_dir / "_manifest.json").read_text())
     on_disk = sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
     assert m["status"] == "done" and sorted(m["files"]) == on_disk
+    assert m["inputs"]["encode_dir"] == f"{rem}/encode" and not _local_paths(m["inputs"]), m["inputs"]
     assert not [k for k in fs.find(key) if ".tmp-" in k]
     from curate.models.checkpoint import load_wvm
 
@@ -112,6 +113,7 @@ def _trained_in_two_runs(r: dict, first: int, rem: str, tmp_path) -> tuple[Path,
     got_dir = download_tree(f"{rem}/train", tmp_path / "got")
     m = json.loads((got_dir / "_manifest.json").read_text())
     assert m["status"] == "done" and m["resumed_from_step"] == first
+    assert not _local_paths(m["inputs"]), m["inputs"]  # names the bucket's folders, not the caches
     assert sorted(m["files"]) == sorted(p.relative_to(got_dir).as_posix() for p in got_dir.rglob("*") if p.is_file())
     fs, key = fsspec.core.url_to_fs(rem)
     assert not [k for k in fs.find(key) if ".tmp-" in k]
