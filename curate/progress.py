@@ -45,21 +45,29 @@ class _Progress:
 
 # What the stages of this process have finished, for the message after Ctrl-C / SIGTERM.
 _PROGRESS: list[dict] = []
+_CHECKPOINTS: dict[str, int] = {}  # training run folder -> the step of the last checkpoint this process saved
 
 
 def reset_progress() -> None:
     _PROGRESS.clear()
+    _CHECKPOINTS.clear()
+
+
+def note_checkpoint(run_dir, step: int) -> None:
+    _CHECKPOINTS[str(run_dir)] = int(step)
 
 
 def progress_note() -> str:
-    """``ingest: 3/8 units done (recorded in OUT/_ledger); rerun the same command to resume``."""
-    if not _PROGRESS:
-        return "no unit had finished; rerun the same command to start again"
+    """``ingest: 3/8 units done (recorded in OUT/_ledger); rerun the same command to resume``, or for a
+    training run ``OUT: checkpoint of step 1250 saved; rerun the same command to resume from it``."""
+    if not _PROGRESS and not _CHECKPOINTS:
+        return "nothing had finished in this run; rerun the same command to start again"
     parts = [f"{p['stage']}: {p['done']}/{p['total']} units done (recorded in {p['out'] / '_ledger'})"
              for p in _PROGRESS]
-    if all(p["done"] == p["total"] for p in _PROGRESS):
+    parts += [f"{d}: checkpoint of step {s} saved" for d, s in _CHECKPOINTS.items()]
+    if not _CHECKPOINTS and all(p["done"] == p["total"] for p in _PROGRESS):
         return "; ".join(parts) + "; nothing is left to do (a rerun finds it done)"
-    return "; ".join(parts) + "; rerun the same command to resume"
+    return "; ".join(parts) + "; rerun the same command to resume" + (" from it" if _CHECKPOINTS else "")
 
 
 class _ProgressCounter:

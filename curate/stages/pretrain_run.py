@@ -25,7 +25,7 @@ from ..stage import StageError
 from .train import _maybe_self_kill
 from .train_config import set_lr
 from .train_io import (_optimizer_state, _optimizer_tensors, _truncate_log, load_latest, log_step, read_log,
-                       write_csv_and_plot)
+                       write_csv_and_plot, write_latest)
 
 RUN_FILES = ("checkpoints", "latest.json", "log.jsonl", "log.csv", "loss.png", "_manifest.json")
 
@@ -57,7 +57,7 @@ def save_checkpoint(out: Path, step: int, model_sd: dict, opt_sd: dict, state: d
         save_file(ten, str(tmp / "optimizer.safetensors"))
         save_file({"torch_cpu": torch.get_rng_state()}, str(tmp / "rng.safetensors"))
         (tmp / "trainer.json").write_text(json.dumps({**state, "step": step, "optimizer": sc}, indent=2, default=float))
-    atomic.write_json(out / "latest.json", {"step": step, "path": f"checkpoints/{final.name}"})
+    write_latest(out, step, final)
     for old in sorted(ck_dir.glob("step_*"))[:-max(int(keep), 1)]:
         shutil.rmtree(old, ignore_errors=True)
     return final

@@ -40,7 +40,8 @@ from ..value.augment import choose_pattern
 from .ema import WeightEMA
 from .encode import encode_config, encoder_config, episode_progress, progress_labels_path, read_progress_labels
 from .train_config import TRAIN_OUTPUTS, model_config, seed_step, set_lr, train_config, train_out_dir
-from .train_io import _optimizer_state, _optimizer_tensors, _truncate_log, log_step, read_log, write_csv_and_plot
+from .train_io import (_optimizer_state, _optimizer_tensors, _truncate_log, log_step, read_log, write_csv_and_plot,
+                       write_latest)
 from .train_validation import _ingest_dir
 
 
@@ -222,7 +223,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim, out: Path, on_checkpoint
             (tmp / "trainer.json").write_text(json.dumps(
                 {"step": st, "config_hash": chash, "optimizer": sc, "numpy_rng": rng.bit_generator.state,
                  "ema_updates": ema.updates if ema is not None else 0}, default=float))
-        atomic.write_json(latest, {"step": st, "path": f"checkpoints/{d.name}"})
+        write_latest(out, st, d)
         for old in sorted((out / "checkpoints").glob("step_*"))[:-max(int(t_cfg["keep_checkpoints"]), 1)]:
             shutil.rmtree(old, ignore_errors=True)
         if on_checkpoint is not None:

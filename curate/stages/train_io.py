@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import atomic
+from ..progress import note_checkpoint
 from ..stage import StageError
 
 
@@ -63,11 +64,17 @@ def save_checkpoint(out: Path, model, opt_sd: dict, trainer_state: dict, keep: i
             save_file(ema, str(tmp / "ema.safetensors"))
         (tmp / "trainer.json").write_text(json.dumps({**trainer_state, "optimizer": sc}, indent=2, default=float))
         (tmp / "curate.json").write_text(json.dumps(curate_meta, indent=2))
-    atomic.write_json(out / "latest.json", {"step": trainer_state["step"], "path": f"checkpoints/{final.name}"})
+    write_latest(out, trainer_state["step"], final)
     steps = sorted(ck_dir.glob("step_*"))
     for old in steps[:-max(int(keep), 1)]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def write_latest(out: Path, step: int, checkpoint: Path) -> None:
+    """``latest.json`` names the checkpoint a rerun resumes from (and Ctrl-C's message says it)."""
+    atomic.write_json(out / "latest.json", {"step": int(step), "path": f"checkpoints/{checkpoint.name}"})
+    note_checkpoint(out, step)
 
 
 def load_latest(out: Path):

@@ -137,3 +137,34 @@ def test_ctrl_c_during_shutdown(tmp_path, dataset):
         assert "interrupted (Ctrl-C)" in err
     run.assert_no_ray_left()
     assert (tmp_path / "out" / "ingest" / "episodes.parquet").is_file()
+
+
+def test_ctrl_c_during_training_names_the_checkpoint_to_resume_from(tmp_path):
+    """Ctrl-C to `curate train` after a checkpoint: 130, no traceback, and the line names the run folder
+    and the step of the last checkpoint saved (what a rerun resumes from), not "no unit had finished"."""
+    import json
+
+    from tests.encode._data import TASKS, smooth_episode
+    from tests.helpers import make_ingested
+    from tests.train.test_cnn_baseline import _recipe as cnn_recipe
+
+    make_ingested(tmp_path / "ingest", [{"frames": smooth_episode(T, i), "task": TASKS[i % 2]}
+                                        for i, T in enumerate([12, 16, 10, 14])], per_shard=2)
+    r = cnn_recipe(tmp_path, 100_000)
+    r["train"]["checkpoint_every"] = 5
+    rec = tmp_path / "r.yaml"
+    rec.write_text(yaml.safe_dump(r))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-m", "curate.cli", "train", str(rec)], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    latest = tmp_path / "train" / "latest.json"
+    t0 = time.monotonic()
+    while not latest.exists() and p.poll() is None and time.monotonic() - t0 < 300:
+        time.sleep(0.05)
+    assert latest.exists(), "no checkpoint before the deadline"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=120)[1]
+    assert p.returncode == 130, err
+    _clean(err)
+    step = json.loads(latest.read_text())["step"]
+    assert f"{tmp_path / 'train'}: checkpoint of step {step} saved; rerun the same command to resume from it" in err, err
