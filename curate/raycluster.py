@@ -56,13 +56,14 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, connect_ti
     Joining gives up after ``connect_timeout`` seconds. True when this call initialised Ray.
     """
     need("ray")
+    # read by Ray when it is imported: a local start binds all interfaces unless this is set first
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS")
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     common = dict(logging_level=logging.WARNING, log_to_driver=True, configure_logging=True)
     if address:
         t = resolve_connect_timeout(connect_timeout)
