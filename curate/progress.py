@@ -61,7 +61,7 @@ def progress_note() -> str:
     """``ingest: 3/8 units done (recorded in OUT/_ledger); rerun the same command to resume``, or for a
     training run ``OUT: checkpoint of step 1250 saved; rerun the same command to resume from it``."""
     if not _PROGRESS and not _CHECKPOINTS:
-        return "nothing had finished in this run; rerun the same command to start again"
+        return "nothing had finished in this run; rerun the same command to go on (from what earlier runs saved)"
     parts = [f"{p['stage']}: {p['done']}/{p['total']} units done (recorded in {p['out'] / '_ledger'})"
              for p in _PROGRESS]
     parts += [f"{d}: checkpoint of step {s} saved" for d, s in _CHECKPOINTS.items()]
