@@ -151,6 +151,18 @@ def record(out: Path, pool: str, task: str, specs: list[dict], res: int, log=pri
     return summary
 
 
+def note_pool(doc_path: Path, key: str, entry: dict) -> None:
+    """Add one (pool, task) to ``pools.json``: read just before the write, and replaced whole, so runs
+    for other pools at the same time keep their entries."""
+    import os
+
+    doc = json.loads(doc_path.read_text()) if doc_path.exists() else {}
+    doc[key] = entry
+    tmp = doc_path.with_name(f".{doc_path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, doc_path)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/robosuite"))
@@ -163,13 +175,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     sizes = {"k": a.k, "n_eval": a.n_eval, "n_pretrain": a.n_pretrain, "res": a.res}
-    pools_doc = a.out / "pools.json"
-    doc = json.loads(pools_doc.read_text()) if pools_doc.exists() else {}
     for pool in a.pools:
         for task in a.tasks:
             specs = plan(pool, task, a.k, a.n_eval, a.n_pretrain)
-            doc[f"{pool}/{task}"] = {"sizes": sizes, "episodes": specs}
-            pools_doc.write_text(json.dumps(doc, indent=1))
+            note_pool(a.out / "pools.json", f"{pool}/{task}", {"sizes": sizes, "episodes": specs})
             record(a.out, pool, task, specs, a.res, log=lambda s: print(s, file=sys.stderr, flush=True))
     return 0
 
