@@ -154,13 +154,10 @@ def record(out: Path, pool: str, task: str, specs: list[dict], res: int, log=pri
 def note_pool(doc_path: Path, key: str, entry: dict) -> None:
     """Add one (pool, task) to ``pools.json``: read just before the write, and replaced whole, so runs
     for other pools at the same time keep their entries."""
-    import os
+    from curate import atomic
 
     doc = json.loads(doc_path.read_text()) if doc_path.exists() else {}
-    doc[key] = entry
-    tmp = doc_path.with_name(f".{doc_path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, doc_path)
+    atomic.write_json(doc_path, {**doc, key: entry})
 
 
 def main(argv=None) -> int:

@@ -8,8 +8,8 @@ stream; if its figures fall to the WVM's, the latents are the limit.
 Every episode is encoded whole (the causal VAE: first frame alone, then groups of 4, the last
 frame repeated up to 1 + 4k: the latents the WVM reads pack 4 frames each) and decoded; with
 ``--per-frame`` every frame is encoded alone instead (the single-frame, image latent). Frame i of
-the copy is the reconstruction of frame i, JPEG-encoded as ingest does. Everything else in the folder (catalog, manifests, text table) is
-copied as it is, so ``curate train`` (``train.ingest_dir``) and ``curate score --ingest`` read the
+the copy is the reconstruction of frame i, JPEG-encoded as ingest does. Everything else in the
+folder (catalog, manifests, text table) is copied as it is, so ``curate train`` (``train.ingest_dir``) and ``curate score --ingest`` read the
 copy like the original. The source folder is only read.
 
 Usage (curate's environment)::
@@ -32,19 +32,17 @@ import torch
 from curate import atomic
 from curate.framestore import JpegAccumulator, ShardWriter, decode_frames, iter_samples
 from curate.textstore import load_vae
+from curate.value.encoding import to_vae_input
 
 
 def reconstruct(vae, frames: np.ndarray, per_frame: bool = False) -> np.ndarray:
     """uint8 frames [T, H, W, 3] -> their VAE reconstructions, uint8 [T, H, W, 3] (the episode as
     one clip, or with ``per_frame`` each frame as a clip of its own)."""
     T = len(frames)
-    pad = 0 if per_frame else (-(T - 1)) % 4
-    x = np.concatenate([frames, np.repeat(frames[-1:], pad, 0)]) if pad else frames
-    x = torch.from_numpy(x).float().div(127.5).sub(1).permute(3, 0, 1, 2)[None]  # [1, 3, T', H, W]
-    if per_frame:
-        x = x.permute(2, 1, 0, 3, 4)  # [T, 3, 1, H, W]
+    # clips of frame indices: T clips of one frame, or one clip with the last frame repeated to 1 + 4k
+    idx = np.arange(T)[:, None] if per_frame else np.minimum(np.arange(T + (-(T - 1)) % 4), T - 1)[None]
     with torch.no_grad():
-        y = vae.decode(vae.encode(x))
+        y = vae.decode(vae.encode(to_vae_input(frames, idx)))  # [clips, 3, frames, H, W]
     y = y[:, :, 0] if per_frame else y[0, :, :T].permute(1, 0, 2, 3)  # [T, 3, H, W]
     return y.add(1).mul(127.5).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
 
