@@ -78,6 +78,8 @@ WVM_STEPS = 4000
 VAE_STEPS, VIDEO_STEPS = 1500, 3000
 # --vae-motion-weight: the domain VAE's reconstruction weight on what moves (None = recipes/own_data.yaml's)
 VAE_MOTION_WEIGHT: float | None = None
+# --vae-dim: the domain VAE's encoder and decoder base width (None = the preset's: vae-small 16)
+VAE_DIM: int | None = None
 # value-window density of the WVM columns (--window-stride, --copies): {} = the demo recipe's encode
 ENCODE_OVERRIDES: dict = {}
 # frame size of every recipe (--res; the data must be generated at it: robosuite_data.py --res)
@@ -91,6 +93,8 @@ def pretrain_section() -> dict:
     pre["vae"]["steps"], pre["video"]["steps"] = VAE_STEPS, VIDEO_STEPS
     if VAE_MOTION_WEIGHT is not None:
         pre["vae"]["motion_weight"] = VAE_MOTION_WEIGHT
+    if VAE_DIM is not None:
+        pre["vae"]["arch"] = {"dim": VAE_DIM, "dec_dim": VAE_DIM}
     return pre
 
 
@@ -357,7 +361,7 @@ def render(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS, RES, VAE_MOTION_WEIGHT
+    global CNN_STEPS, WVM_STEPS, VAE_STEPS, VIDEO_STEPS, RES, VAE_MOTION_WEIGHT, VAE_DIM
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("out/robosuite"))
     ap.add_argument("--out", type=Path, default=REPO / "out" / "world_prior")
@@ -375,6 +379,8 @@ def main(argv=None) -> int:
     ap.add_argument("--video-steps", type=int, default=VIDEO_STEPS, help="curate pretrain video steps")
     ap.add_argument("--vae-motion-weight", type=float, default=None,
                     help="the domain VAE's motion_weight (0 = plain reconstruction; default own_data.yaml's)")
+    ap.add_argument("--vae-dim", type=int, default=None,
+                    help="the domain VAE's base width, encoder and decoder (default the preset's; cost ~ width^2)")
     ap.add_argument("--pretrain-seed", type=int, default=None,
                     help="pretrain the world model once with this seed and share it across value seeds "
                          "(default: once per value seed)")
@@ -402,7 +408,7 @@ def main(argv=None) -> int:
     if a.copies:
         ENCODE_OVERRIDES["copies"], suffix = a.copies, suffix + f"_c{a.copies}"
     CNN_STEPS, WVM_STEPS = a.cnn_steps or CNN_STEPS, a.wvm_steps or WVM_STEPS
-    VAE_STEPS, VIDEO_STEPS, VAE_MOTION_WEIGHT = a.vae_steps, a.video_steps, a.vae_motion_weight
+    VAE_STEPS, VIDEO_STEPS, VAE_MOTION_WEIGHT, VAE_DIM = a.vae_steps, a.video_steps, a.vae_motion_weight, a.vae_dim
     a.out.mkdir(parents=True, exist_ok=True)
     run = Runner(a.curate_cli, a.out / "commands.log", a.dry_run)
     res_path = a.out / "results.json"
