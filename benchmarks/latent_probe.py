@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from curate import atomic
-from curate.framestore import decode_frames, iter_samples
+from curate.framestore import iter_catalog_episodes, iter_samples
 from curate.shards import decode_sample, shard_paths
 from curate.textstore import load_vae
 from curate.value.augment import shift_frames
@@ -75,15 +75,10 @@ def image_latents(vae, frames: np.ndarray, idx) -> torch.Tensor:
 
 
 def episode_frames(ingest: Path, keys: set[str]):
-    """(episode key, catalog row, uint8 frames [T, H, W, 3]) of the ingest's episodes in ``keys``."""
-    cat = {r["episode_key"]: r for r in pq.read_table(ingest / "episodes.parquet").to_pylist()}
-    by_shard: dict[str, set] = {}
-    for k in keys:
-        by_shard.setdefault(cat[k]["frames_shard"], set()).add(k)
-    for shard, ks in sorted(by_shard.items()):
-        for s in iter_samples(ingest / "frames" / shard):
-            if s["__key__"] in ks:
-                yield s["__key__"], cat[s["__key__"]], decode_frames(s["frames.safetensors"])
+    """(catalog row, uint8 frames [T, H, W, 3]) of the ingest's episodes in ``keys``."""
+    rows = [r for r in pq.read_table(ingest / "episodes.parquet").to_pylist()
+            if r["status"] == "ok" and r["episode_key"] in keys]
+    return iter_catalog_episodes(ingest, rows)
 
 
 def load_windows(encode: Path, vae=None, ingest: Path | None = None, copies: int = 0, shift: int = 0, seed: int = 0):
@@ -105,7 +100,8 @@ def load_windows(encode: Path, vae=None, ingest: Path | None = None, copies: int
         for i, (k, _) in enumerate(where):
             by_ep.setdefault(k, []).append(i)
         lat = [[None] * len(cur) for _ in range(copies + 1)]  # copy 0 as recorded, then the shifted ones
-        for k, _, frames in episode_frames(ingest, set(by_ep)):
+        for row, frames in episode_frames(ingest, set(by_ep)):
+            k = row["episode_key"]
             idx = [where[i][1] for i in by_ep[k]]
             for c in range(copies + 1):
                 f = frames if c == 0 else shift_frames(frames, *rng.integers(-shift, shift + 1, 2))
@@ -141,11 +137,11 @@ def score(probe: Probe, vae, mode: str, eval_ingest: Path, template: pa.Table, k
     """The template's rows with ``value`` = the probe's value of each frame (from the latent
     anchored at it: the window's current latent, or with ``mode`` 'image' the frame's own)."""
     values: dict[str, np.ndarray] = {}
-    for k, row, frames in episode_frames(eval_ingest, set(template.column("episode_key").to_pylist())):
+    for row, frames in episode_frames(eval_ingest, set(template.column("episode_key").to_pylist())):
         task = torch.full((len(frames),), keys.index(row["task_key"]))
         t = np.arange(len(frames))
         cur = image_latents(vae, frames, t) if mode == "image" else encode_current_windows(vae, frames, t, mode=mode)
-        values[k] = probe(cur, task)[:, -1].clamp(0, 1).numpy()  # the value of anchor frame t
+        values[row["episode_key"]] = probe(cur, task)[:, -1].clamp(0, 1).numpy()  # the value of anchor frame t
     ek = template.column("episode_key").to_pylist()
     fi = template.column("frame_index").to_pylist()
     v = pa.array([float(values[k][f]) for k, f in zip(ek, fi)], pa.float32())

@@ -205,6 +205,20 @@ def read_episode(frames_dir: str | Path, shard: str, episode_key: str) -> tuple[
     raise KeyError(f"episode {episode_key} not in {shard}")
 
 
+def iter_catalog_episodes(ingest_dir: str | Path, rows) -> Iterator[tuple[dict, np.ndarray]]:
+    """(catalog row, frames [T, H, W, 3]) of each ``episodes.parquet`` row's episode, each shard of
+    ``<ingest_dir>/frames`` read once; shards in name order, episodes in file order."""
+    by_shard: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by_shard.setdefault(r["frames_shard"], {})[r["episode_key"]] = r
+    for shard in sorted(by_shard):
+        path = Path(ingest_dir) / "frames" / shard
+        for s in iter_samples(path):
+            r = by_shard[shard].get(s["__key__"])
+            if r is not None:
+                yield r, decode_frames(s["frames.safetensors"], where=path)
+
+
 def sample_meta(sample: dict, shard: str | os.PathLike) -> dict:
     """The ``<key>.json`` member of a sample, or FrameStoreError naming the shard."""
     try:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..framestore import decode_frames, iter_samples
+from ..framestore import iter_catalog_episodes
 from ..models.checkpoint import load_wan_video, save_sharded
 from ..models.configs import get_vae_config
 from ..models.wan_vae import WanVAE
@@ -129,14 +129,9 @@ def load_frame_pool(ingest_dirs: list[Path], pools, max_episodes=None) -> tuple[
         if not cat.exists():
             raise StageError(f"{cat}: no ingest catalog; run `curate ingest` first")
         rows = [r for r in pq.read_table(cat).to_pylist() if r["status"] == "ok" and (r["pool"] or "train") in pools]
-        by_shard: dict[str, set] = {}
-        for r in rows:
-            by_shard.setdefault(r["frames_shard"], set()).add(r["episode_key"])
-        for shard, want in sorted(by_shard.items()):
-            for s in iter_samples(d / "frames" / shard):
-                if s["__key__"] in want:
-                    frames.append(decode_frames(s["frames.safetensors"]))
-                    keys.append(f"{d.name}/{s['__key__']}")
+        for r, f in iter_catalog_episodes(d, rows):
+            frames.append(f)
+            keys.append(f"{d.name}/{r['episode_key']}")
     if max_episodes:
         frames, keys = frames[:int(max_episodes)], keys[:int(max_episodes)]
     if not frames:
