@@ -28,8 +28,9 @@ sources:
 ingest: {episodes_per_shard: 16}
 encode:                         # the value windows (paper: rewinding 0.5, plateau 0.1)
   window_stride: 1              # every frame anchors a window: with few episodes, density is what values learn from
-  # copies: 2 (+ one pass shifted up to encode.shift px) doubles encode time; within noise of stride 1 alone
-  # on robosuite (docs/results.md, "Value-window density")
+  # copies: N adds N-1 passes, each shifted up to encode.shift px: N x the encode time. On robosuite, 2 was within
+  # noise of 1; 5 gave -0.02 Hesitation-RMSE, retries unchanged, at 3-5x the encode (docs/results.md, "Value-window
+  # density", "Five augmented copies")
   rewind_ratio: 0.5
   plateau_ratio: 0.1
   vae_mode: window
