@@ -30,7 +30,6 @@ ingest, whose rows are kept and whose ``value`` column is replaced)::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -176,9 +175,8 @@ def main(argv=None) -> int:
         ap.error("--steps must be at least 100 (the one-cycle schedule warms up over 5 %)")
     if a.copies and a.latent != "image":
         ap.error("--copies needs --latent image")
-    vae = load_vae(a.encode / "vae")[0].eval()
-    mode = "image" if a.latent == "image" else json.loads((a.encode / "vae" / "config.json").read_text()).get(
-        "vae_mode", "window")
+    vae, info = load_vae(a.encode / "vae")
+    mode = "image" if a.latent == "image" else info.get("vae_mode", "window")
     cur, vals, keys, task = load_windows(a.encode, vae if a.latent == "image" else None, a.ingest, a.copies,
                                          a.shift, a.seed)
     print(f"[probe] {len(cur)} windows, latent {tuple(cur.shape[1:])} ({mode}), {len(keys)} tasks", file=sys.stderr)
