@@ -10,6 +10,10 @@ cnn            the no-world-model reference: ``model.preset: cnn-baseline`` (fra
 wvm-demo       the project's best CPU WVM today: the ``model`` / ``train`` sections of
                recipes/demo_model.yaml (synthetic-frame VAE, video stream from scratch, λ = 0)
 scratch        domain VAE (``curate pretrain vae``), video stream from scratch, λ = 1 (paper "scratch")
+pixels         scratch + the anchor frame's pixels as value tokens (``model.arch.value_pixels``; not in
+               the paper; its windows store their frames: an encode of their own under ``_domain_pix/``)
+pixels-vdrop   pixels + ``value_video_dropout: 0.25`` (a quarter of the training windows' value
+               tokens read no video token)
 pretrained     video stream from ``curate pretrain video`` on the unlabeled pool, λ = 1, p = 0.5
 no-video-loss  pretrained, λ = 0 (paper "w/o L_video")
 frozen         pretrained, video stream frozen (paper "frozen")
@@ -67,11 +71,12 @@ TASKS = ("Lift", "PickPlaceCan", "Stack")
 METRICS = ("hesitation_rmse", "retry_voc", "expert_voc")
 LABEL = {"hesitation_rmse": "Hesitation-RMSE ↓", "retry_voc": "Retry-VOC ↑", "expert_voc": "Expert-VOC ↑"}
 PRETRAINED = ("pretrained", "no-video-loss", "frozen", "p0", "p1", "hl-gauss")
-DOMAIN = ("scratch",) + PRETRAINED          # the columns on the domain VAE of `curate pretrain vae`
+PIXELS = ("pixels", "pixels-vdrop")          # + the anchor frame as value tokens; their windows store it
+DOMAIN = ("scratch",) + PIXELS + PRETRAINED  # the columns on the domain VAE of `curate pretrain vae`
 COLUMNS = ("linear", "cnn", "wvm-demo") + DOMAIN
 
 # wall-clock budget of the value step per column (minutes, 2 shared CPU cores); steps are set to fit
-BUDGET_MIN = {"cnn": 15, "wvm-demo": 15, "scratch": 15, **{c: 15 for c in PRETRAINED}}
+BUDGET_MIN = {"cnn": 15, "wvm-demo": 15, "scratch": 15, **{c: 15 for c in PIXELS + PRETRAINED}}
 CNN_STEPS = 1500
 WVM_STEPS = 4000
 # the pretraining budget (separate from the value step), per pretraining seed
@@ -120,8 +125,12 @@ def column_sections(col: str, seed: int, out: Path) -> tuple[dict, dict, dict]:
     if col == "wvm-demo":
         return model, train, encode
     pre = out / "pretrain" / f"s{seed}" / "pretrain"
-    if col == "scratch":
-        return {**model, "vae_path": str(pre / "vae"), "lam": 1.0}, train, encode
+    if col == "scratch" or col in PIXELS:
+        model = {**model, "vae_path": str(pre / "vae"), "lam": 1.0}
+        if col in PIXELS:  # + the anchor frame's pixels as value tokens (model.arch.value_pixels)
+            model["arch"] = {**(model.get("arch") or {}), "value_pixels": True,
+                             **({"value_video_dropout": 0.25} if col == "pixels-vdrop" else {})}
+        return model, train, encode
     model = {**model, "vae_path": str(pre / "vae"), "wan_dir": str(pre / "video"), "video_init": "wan", "lam": 1.0,
              "prefix_p": 0.5}
     if col == "no-video-loss":
@@ -232,7 +241,8 @@ def value_run(run: Runner, col: str, name: str, data: Path, out: Path, seed: int
                    **({"datasets": [f"eval_{held}"]} if held else {})}}
     secs = {}
     if col in DOMAIN:  # one ingest + encode per (seed, setting) for every column on the domain VAE
-        shared = out / "runs" / "_domain" / name
+        # windows that store their anchor frame (the pixels column) are another encode
+        shared = out / "runs" / ("_domain_pix" if col in PIXELS else "_domain") / name
         rs = write_recipe(shared / "recipe.yaml", {**r, "output": str(shared), "score": {}})
         secs["ingest"] = run("ingest", rs, done=shared / "encode" / "_manifest.json")
         r["train"] = {**train, "encode_dir": str(shared / "encode"), "ingest_dir": str(shared / "ingest")}
@@ -436,7 +446,7 @@ def main(argv=None) -> int:
                 name = f"{setting}_s{seed}"
                 if col in DOMAIN:
                     pre = pretrain(run, a.data, a.out, seed if a.pretrain_seed is None else a.pretrain_seed,
-                                   a.k[0], a.tasks, video=col != "scratch")
+                                   a.k[0], a.tasks, video=col != "scratch" and col not in PIXELS)
                     if "skipped" in pre:
                         skipped[col] = pre["skipped"]
                         print(f"[world_prior] {col}: skipped: {pre['skipped']}", file=sys.stderr)

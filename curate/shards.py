@@ -3,7 +3,9 @@
 One sample per window; key ``<episode_key>_<anchor:06d>_<pattern initial>`` (no dots):
 
 * ``<key>.latents.safetensors`` — ``cur`` and ``fut``: the current and future VAE latents,
-  each ``[C, 1, h, w]`` (dtype from ``encode.latent_dtype``, bf16 by default);
+  each ``[C, 1, h, w]`` (dtype from ``encode.latent_dtype``, bf16 by default), and ``pix``, the
+  window's anchor frame uint8 ``[R, R', 3]`` (after an augmented copy's shift), when the
+  recipe's model reads pixels (``model.arch.value_pixels``);
 * ``<key>.json`` — ``episode_key``, ``dataset``, ``anchor``, ``T`` (frames of the resampled
   episode), ``values`` (h+1 floats: prefix + chunk, after rewinding), ``pattern``, ``clip``
   (the 2h+1 frame indices that were encoded), ``task_key``, ``label_source``
@@ -34,10 +36,13 @@ def sample_key(episode_key: str, anchor: int, pattern: str, copy: int = 0) -> st
     return f"{episode_key}_{int(anchor):06d}_{pattern[0]}" + (f"{int(copy)}" if copy else "")
 
 
-def encode_sample(cur: torch.Tensor, fut: torch.Tensor, meta: dict, dtype=torch.bfloat16) -> dict[str, bytes]:
+def encode_sample(cur: torch.Tensor, fut: torch.Tensor, meta: dict, dtype=torch.bfloat16,
+                  pix: torch.Tensor | None = None) -> dict[str, bytes]:
     from safetensors.torch import save
 
     t = {"cur": cur.to(dtype).contiguous(), "fut": fut.to(dtype).contiguous()}
+    if pix is not None:
+        t["pix"] = pix.to(torch.uint8).contiguous()
     return {LATENTS: save(t), "json": json.dumps(meta, sort_keys=True).encode()}
 
 
@@ -55,8 +60,11 @@ def decode_sample(sample: dict) -> dict:
         meta = json.loads(meta)
     elif isinstance(meta, str):
         meta = json.loads(meta)
-    return {"cur": t["cur"].float(), "fut": t["fut"].float(),
-            "values": torch.tensor(meta["values"], dtype=torch.float32), "meta": meta}
+    out = {"cur": t["cur"].float(), "fut": t["fut"].float(),
+           "values": torch.tensor(meta["values"], dtype=torch.float32), "meta": meta}
+    if "pix" in t:
+        out["pix"] = t["pix"]
+    return out
 
 
 class BoundedShardWriter:

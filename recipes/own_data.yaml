@@ -41,6 +41,9 @@ model:                          # the paper's configuration: pretrained video st
     video: {dim: 64, ffn_dim: 128, num_layers: 3}
     value_dim: 48
     value_ffn_dim: 96
+    value_pixels: true          # + the anchor frame's pixels as value tokens (not in the paper): at 64 px the VAE
+                                # latents lose small objects; on robosuite this lifted Retry-VOC 0.54 -> 0.90
+                                # (docs/results.md, "The anchor frame's pixels"); ~1.6x the CPU per value step
   vae: vae-small                # width preset; curate fit sets model.vae_path: <output>/pretrain/vae
   text: text-tiny
   lam: 1.0                      # video co-training on (~1.3x the CPU of a λ = 0 step: benchmarks/lambda_cost.py)
@@ -66,7 +69,7 @@ pretrain:
     checkpoint_every: 500
     threads: 1
 train:
-  steps: 8000
+  steps: 4000                   # ~9 min CPU with value_pixels (benchmarks/world_prior.py's value step)
   batch_size: 32
   lr: 2.0e-3
   warmup_steps: 200

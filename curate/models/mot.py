@@ -34,18 +34,20 @@ class MoTLayer(nn.Module):
         self.vb, self.wb = vb, wb
         object.__setattr__(self, "_owner", owner)   # for cfg.attn_impl; not a child module
 
-    def forward(self, xc, e0c, rc, ctx_c, xf, e0f, rf, xv, e0v, ctx_v, n_cur=None, ckv=None):
+    def forward(self, xc, e0c, rc, ctx_c, xf, e0f, rf, xv, e0v, ctx_v, n_cur=None, ckv=None, vmask=None):
         """Tokens x* [B, L*, D*] fp32, modulation inputs e0* [B, L*, 6, D*], RoPE tables r* =
         (cos, sin), embedded text ctx_c / ctx_v. xf/xv may be None (no future / value tokens).
         ``n_cur`` (split attention, no xf): xc holds the current tokens [:n_cur] followed by the
         future tokens (one pass of the shared video block over both: the same numbers, half the
         per-op overhead of two passes). ``ckv``: the video block's text keys/values
-        (:class:`TextKV`), replacing ``ctx_c``. Returns (xc, xf, xv, k_cur, v_cur)."""
+        (:class:`TextKV`), replacing ``ctx_c``. ``vmask`` [B, 1, 1, Lc + Lv] bool (split attention
+        only): which keys each window's value tokens may read (``value_video_dropout``). Returns
+        (xc, xf, xv, k_cur, v_cur)."""
         vb, wb = self.vb, self.wb
         mc = vb.mod(e0c)
         qc, kc, vc = vb.self_qkv(xc, mc, *rc)
         if n_cur is not None and n_cur < xc.shape[1]:
-            return self._fused(xc, mc, qc, kc, vc, ctx_c, xv, e0v, ctx_v, n_cur)
+            return self._fused(xc, mc, qc, kc, vc, ctx_c, xv, e0v, ctx_v, n_cur, vmask)
         mf = mv = None
         if xf is not None:
             mf = vb.mod(e0f)
@@ -55,6 +57,8 @@ class MoTLayer(nn.Module):
             qv, kv, vv = wb.self_qkv(xv, mv)          # value tokens: no RoPE
         sdpa = F.scaled_dot_product_attention
         if self._owner.cfg.attn_impl == "joint":
+            if vmask is not None:
+                raise ValueError("value_video_dropout needs attn_impl 'split'")
             qs, ks, vs, lens = [qc], [kc], [vc], [qc.shape[2]]
             for extra in ((qf, kf, vf) if xf is not None else None, (qv, kv, vv) if xv is not None else None):
                 if extra is not None:
@@ -68,7 +72,7 @@ class MoTLayer(nn.Module):
         else:
             oc = sdpa(qc, kc, vc)
             of = sdpa(qf, torch.cat([kc, kf], 2), torch.cat([vc, vf], 2)) if xf is not None else None
-            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2)) if xv is not None else None
+            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2), attn_mask=vmask) if xv is not None else None
         ckv = vb.cross_kv(ctx_c) if ckv is None else ckv
         xc = vb.finish(xc, unheads(oc), mc, ckv)
         if xf is not None:
@@ -77,7 +81,7 @@ class MoTLayer(nn.Module):
             xv = wb.finish(xv, unheads(ov), mv, wb.cross_kv(ctx_v))
         return xc, xf, xv, kc, vc
 
-    def _fused(self, x, m, q, k, v, ctx_c, xv, e0v, ctx_v, lc):
+    def _fused(self, x, m, q, k, v, ctx_c, xv, e0v, ctx_v, lc, vmask=None):
         """Split attention over [current ‖ future] tokens computed in one pass (see forward)."""
         vb, wb = self.vb, self.wb
         sdpa = F.scaled_dot_product_attention
@@ -87,7 +91,7 @@ class MoTLayer(nn.Module):
         if xv is not None:
             mv = wb.mod(e0v)
             qv, kv, vv = wb.self_qkv(xv, mv)
-            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2))
+            ov = sdpa(qv, torch.cat([kc, kv], 2), torch.cat([vc, vv], 2), attn_mask=vmask)
         x = vb.finish(x, unheads(o), m, vb.cross_kv(ctx_c))
         if xv is not None:
             xv = wb.finish(xv, unheads(ov), mv, wb.cross_kv(ctx_v))

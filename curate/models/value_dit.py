@@ -1,5 +1,6 @@
 """The value stream of the World Value Model: ``ValueDiT`` (a narrow Wan-style DiT over the value
-tokens [prefix, v_1..v_H], same depth as the video DiT) and its Wan-style initialisation."""
+tokens [prefix, v_1..v_H], same depth as the video DiT) and its Wan-style initialisation, and
+``PixelStem`` (``value_pixels``: the anchor frame's pixels as extra value tokens)."""
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -11,6 +12,33 @@ from .wan_dit import Head, WanBlock, _time, pad_text, sinusoidal_embedding, xavi
 
 if TYPE_CHECKING:  # why: annotations only; wvm imports this module (a true cycle)
     from .wvm import WVMConfig
+
+
+class PixelStem(nn.Module):
+    """The anchor frame's pixels as value tokens (``WVMConfig.value_pixels``; not in the paper).
+
+    uint8 [B, R, R', 3] → four stride-2 3×3 convs (16/32/64/64, GroupNorm, GELU) → average pool
+    to a ``grid`` × ``grid`` map → Linear → [B, grid², D] + a learned position embedding. Why: at
+    CPU resolutions the VAE latents lose the small objects and a still arm's place in the task
+    that a per-frame CNN reads from the pixels (docs/results.md, stops 21–23)."""
+
+    def __init__(self, dim: int, grid: int = 4, channels=(16, 32, 64, 64)):
+        super().__init__()
+        convs, c_in = [], 3
+        for c in channels:
+            convs += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.GELU()]
+            c_in = c
+        self.cnn = nn.Sequential(*convs)
+        self.grid = int(grid)
+        self.proj = nn.Linear(c_in, dim)
+        self.pos = nn.Parameter(torch.randn(1, self.grid ** 2, dim) * 0.02)
+
+    def forward(self, pix: torch.Tensor) -> torch.Tensor:
+        """uint8 (or float 0–255) [B, R, R', 3] → [B, grid², D] fp32."""
+        w = self.proj.weight
+        x = pix.permute(0, 3, 1, 2).to(w.dtype).div(127.5).sub(1.0)
+        x = nn.functional.adaptive_avg_pool2d(self.cnn(x), self.grid).flatten(2).transpose(1, 2)
+        return (self.proj(x) + self.pos.to(w.dtype)).float()
 
 
 class ValueDiT(nn.Module):
@@ -30,6 +58,8 @@ class ValueDiT(nn.Module):
         self.head = Head(D, 1 if cfg.head == "flow" else cfg.n_bins, vc.eps)
         self.freq_dim, self.dim, self.text_len = cfg.value_freq_dim, D, vc.text_len
         self.init_weights()
+        # built after init_weights: the stem keeps PyTorch's conv init (xavier is for the DiT linears)
+        self.pixel_stem = PixelStem(D, cfg.pixel_grid) if cfg.value_pixels else None
 
     def init_weights(self):
         xavier_linears(self)

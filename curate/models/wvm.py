@@ -8,18 +8,19 @@ Public API (what training and scoring call)
 ``WVM.training_loss(batch, generator=None, lam=None, prefix_p=None) -> dict``
     batch: ``cur`` [B,C,1,h,w] clean current latent, ``fut`` [B,C,1,h,w] clean future latent,
     ``values`` [B,H+1] (prefix + chunk, in [0,1]), ``text`` [B,L,text_dim] zero padded,
-    ``text_lens`` [B]. Returns ``loss``, ``value_loss``, ``video_loss`` (scalars; video_loss
+    ``text_lens`` [B], and ``pix`` uint8 [B,R,R',3] (the windows' anchor frames) when
+    ``cfg.value_pixels``. Returns ``loss``, ``value_loss``, ``video_loss`` (scalars; video_loss
     is 0 when lam == 0 or the video stream is frozen; then the future tokens are not even
     computed, since nothing the value stream reads depends on them).
 ``WVM.predict_values(cur, text, text_lens, prefix, steps=1, samples=1, generator=None,
     clamp=False) -> Tensor[B, samples, H]``   (no grad; flow: Euler from noise; hlgauss:
     expectation decoding, ``steps``/noise unused; ``clamp`` clips to [0,1], off by default).
-``WVM.build_cache(cur, text, text_lens, text_kv=None) -> VideoCache`` and
+``WVM.build_cache(cur, text, text_lens, text_kv=None, pix=None) -> VideoCache`` and
 ``WVM.text_kv(text, text_lens) -> TextKV``  (the per-layer text cross-attention keys/values
     of both streams; they depend on the text alone, so scoring computes them once per task
     and passes them to ``build_cache``, which broadcasts a 1-row ``TextKV`` over the windows)
 ``WVM.value_forward(cache, value_in, t_value) -> [B, H+1, out]``  (cached value passes).
-``WVM.forward(cur, text, text_lens, value_in, t_value, fut=None, t_fut=None) -> dict``
+``WVM.forward(cur, text, text_lens, value_in, t_value, fut=None, t_fut=None, pix=None) -> dict``
     (``value`` [B,H+1,out], ``video`` Wan prediction for ``fut`` [B,C,1,h,w] or None).
 ``WVM.freeze_video(flag=True)``     ablation: video stream frozen.
 ``WVM.mot_layers``                  list of ``MoTLayer`` (video.blocks[i] + value.blocks[i]): the
@@ -38,7 +39,12 @@ independently for the value chunk (tau_v) and the future latents (tau_f) per sam
 Tokens: current video (RoPE frame 0, t = 0), future video (RoPE frame 1, t = sigma_f*1000),
 value tokens [prefix, v_1..v_H] (no RoPE; a learned per-position embedding; the prefix is
 clean, t = 0; chunk tokens t = sigma_v*1000; the hlgauss head feeds the chunk tokens a
-constant 0 at t = 1000, i.e. a "pure noise" placeholder).
+constant 0 at t = 1000, i.e. a "pure noise" placeholder). With ``value_pixels`` the value
+sequence starts with ``pixel_grid**2`` pixel tokens of the anchor frame (``PixelStem``, t = 0),
+[pix_1..pix_P, prefix, v_1..v_H]; outputs keep only the H+1 value positions.
+``value_video_dropout`` q (training only; not in the paper): for a share q of the windows the
+value tokens read no video token, so the value must come from the pixels, text and prefix
+there — what keeps a small value stream from leaning on the video tokens alone.
 Attention (every layer): current video -> current video; future video -> current+future;
 value -> current video + value. Video never reads value tokens. ``attn_impl='split'``
 (default) runs these as three SDPA calls (exactly the masked joint attention, and it keeps
@@ -83,6 +89,10 @@ class WVMConfig:
     bf16: bool = False            # bf16 autocast (GPU)
     freeze_video: bool = False
     video_init: str = "wan"       # 'wan' (load official weights) | 'scratch' (random init)
+    value_pixels: bool = False    # the anchor frame's pixels as extra value tokens (PixelStem); not in the paper
+    pixel_grid: int = 4           # PixelStem tokens: pixel_grid ** 2
+    pixel_shift: int = 4          # training augmentation of those pixels: a random ±shift px translation
+    value_video_dropout: float = 0.0  # training: share of windows whose value tokens do not see the video tokens
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -93,6 +103,20 @@ class WVMConfig:
     def from_dict(cls, d: dict) -> "WVMConfig":
         d = dict(d)
         return cls(video=DiTConfig(**d.pop("video")), **d)
+
+
+def random_shift(pix: torch.Tensor, max_shift: int, generator=None) -> torch.Tensor:
+    """pix [B,R,R',C] each translated by its own random (dx, dy) in [-max_shift, max_shift],
+    edges replicated (the CNN reference's augmentation, on the device's generator)."""
+    B, R, W = pix.shape[:3]
+    m = int(max_shift)
+    d = torch.randint(-m, m + 1, (B, 2), device=pix.device, generator=generator)
+    p = F.pad(pix.permute(0, 3, 1, 2).float(), (m, m, m, m), mode="replicate")
+    ys = (m - d[:, 1])[:, None] + torch.arange(R, device=pix.device)[None]      # [B, R]
+    xs = (m - d[:, 0])[:, None] + torch.arange(W, device=pix.device)[None]      # [B, W]
+    b = torch.arange(B, device=pix.device)[:, None, None]
+    out = p.permute(0, 2, 3, 1)[b, ys[:, :, None], xs[:, None, :]]              # [B, R, W, C]
+    return out.to(pix.dtype)
 
 
 def video_flow_loss(wan_pred, fut, eps):
@@ -149,10 +173,13 @@ class WVM(nn.Module):
         return self._mot[i](*args, **kw)
 
     # ------------------------------------------------------------------ forward passes
-    def forward(self, cur, text, text_lens, value_in=None, t_value=None, fut=None, t_fut=None):
+    def forward(self, cur, text, text_lens, value_in=None, t_value=None, fut=None, t_fut=None, pix=None,
+                drop_video=None):
         """cur/fut [B,C,1,h,w]; text [B,L,text_dim]; value_in [B,H+1]; t_value [B,H+1] and t_fut
-        [B] in Wan units (sigma*1000). Returns dict(value=[B,H+1,out] | None,
-        video=[B,C,1,h,w] Wan prediction for fut | None, cur_tokens=[B,Lc,D])."""
+        [B] in Wan units (sigma*1000); pix uint8 [B,R,R',3] (``value_pixels``); drop_video [B] bool:
+        windows whose value tokens read no video token (``value_video_dropout``). Returns
+        dict(value=[B,H+1,out] | None, video=[B,C,1,h,w] Wan prediction for fut | None,
+        cur_tokens=[B,Lc,D])."""
         text = self._mask_text(text, text_lens)
         with self._autocast(cur.device):
             xc, ec, e0c, cc, sc, grid = self._prep_video(cur, 0, None)
@@ -163,10 +190,13 @@ class WVM(nn.Module):
                 rf = (cf, sf)
             xv = e0v = ev = ctx_v = None
             if value_in is not None:
-                xv = self.value.embed_tokens(value_in)
-                ev, e0v = self.value.embed_time(t_value.float())
+                xv, ev, e0v = self._value_tokens(value_in, t_value, self._pixel_tokens(pix))
                 ctx_v = self.value.embed_text(text)
             lc = n_cur = xc.shape[1]
+            vmask = None
+            if drop_video is not None and xv is not None:  # value -> [current video ‖ value] keys
+                vmask = torch.ones(xc.shape[0], 1, 1, lc + xv.shape[1], dtype=torch.bool, device=xc.device)
+                vmask[:, 0, 0, :lc] = ~drop_video.to(xc.device)[:, None]
             if xf is not None and self.cfg.attn_impl == "split":  # one pass over [cur ‖ fut] per layer
                 xc = torch.cat([xc, xf], 1)
                 e0c = torch.cat([e0c, e0f], 1)
@@ -175,17 +205,35 @@ class WVM(nn.Module):
             for i in range(len(self.video.blocks)):
                 args = (xc, e0c, (cc, sc), ctx_c, xf, e0f, rf, xv, e0v, ctx_v, n_cur)
                 if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
-                    xc, xf, xv, _, _ = checkpoint(self._mot[i], *args, use_reentrant=False)
+                    xc, xf, xv, _, _ = checkpoint(self._mot[i], *args, use_reentrant=False, vmask=vmask)
                 else:
-                    xc, xf, xv, _, _ = self._layer(i, *args)
+                    xc, xf, xv, _, _ = self._layer(i, *args, vmask=vmask)
             if xc.shape[1] > lc:
                 xc, xf = xc[:, :lc], xc[:, lc:]
             out = {"cur_tokens": xc, "value": None, "video": None}
             if xv is not None:
-                out["value"] = self.value.head(xv, ev).float()
+                out["value"] = self.value.head(xv, ev).float()[:, -value_in.shape[1]:]
             if xf is not None:
                 out["video"] = self.video.unpatchify(self.video.head(xf, ef).float(), gridf)
         return out
+
+    def _pixel_tokens(self, pix):
+        """pix uint8 [B,R,R',3] -> [B,P,Dv] (None without ``value_pixels``)."""
+        if self.value.pixel_stem is None:
+            return None
+        if pix is None:
+            raise ValueError("this WVM reads the anchor frames (model.arch.value_pixels): pass pix")
+        return self.value.pixel_stem(pix.to(self.value.pixel_stem.proj.weight.device))
+
+    def _value_tokens(self, value_in, t_value, pix_tok=None):
+        """Value tokens [B,(P+)H+1,Dv] and their time embeddings; pixel tokens first, clean (t = 0)."""
+        xv = self.value.embed_tokens(value_in)
+        t_value = t_value.float()
+        if pix_tok is not None:
+            xv = torch.cat([pix_tok, xv], 1)
+            t_value = torch.cat([t_value.new_zeros(t_value.shape[0], pix_tok.shape[1]), t_value], 1)
+        ev, e0v = self.value.embed_time(t_value)
+        return xv, ev, e0v
 
     def text_kv(self, text, text_lens=None) -> TextKV:
         """text [B, L, text_dim] -> the per-layer text keys/values of both streams."""
@@ -196,9 +244,10 @@ class WVM(nn.Module):
             return TextKV([b.cross_kv(ctx_c) for b in self.video.blocks],
                           [b.cross_kv(ctx_v) for b in self.value.blocks])
 
-    def build_cache(self, cur, text=None, text_lens=None, text_kv: TextKV | None = None) -> VideoCache:
+    def build_cache(self, cur, text=None, text_lens=None, text_kv: TextKV | None = None, pix=None) -> VideoCache:
         """Run the video stream on the current latent only (t = 0) and keep what the value
-        stream reads: per-layer k/v of the current tokens and the value text k/v.
+        stream reads: per-layer k/v of the current tokens and the value text k/v (and, with
+        ``value_pixels``, the anchor frames ``pix`` [B,R,R',3] embedded as pixel tokens).
         ``text_kv`` (from :meth:`text_kv`, one row per window or one for all) replaces
         ``text``/``text_lens``: the text half of the work, done once per task."""
         tkv = (text_kv if text_kv is not None else self.text_kv(text, text_lens)).expand(cur.shape[0])
@@ -209,20 +258,20 @@ class WVM(nn.Module):
                 xc, _, _, kc, vc = self._layer(i, xc, e0c, (cc, sc), None, None, None, None, None, None, None,
                                                ckv=tkv.video[i])
                 ks.append(kc); vs.append(vc)
-        return VideoCache(ks, vs, [k for k, _ in tkv.value], [v for _, v in tkv.value])
+            pix_tok = self._pixel_tokens(pix)
+        return VideoCache(ks, vs, [k for k, _ in tkv.value], [v for _, v in tkv.value], pix_tok)
 
     def value_forward(self, cache: VideoCache, value_in, t_value):
         """value_in [B,H+1], t_value [B,H+1] (Wan units) -> [B, H+1, out] using the cache."""
         sdpa = F.scaled_dot_product_attention
         with self._autocast(value_in.device):
-            xv = self.value.embed_tokens(value_in)
-            ev, e0v = self.value.embed_time(t_value.float())
+            xv, ev, e0v = self._value_tokens(value_in, t_value, cache.pix)
             for i, wb in enumerate(self.value.blocks):
                 mv = wb.mod(e0v)
                 q, k, v = wb.self_qkv(xv, mv)
                 o = sdpa(q, torch.cat([cache.k[i], k], 2), torch.cat([cache.v[i], v], 2))
                 xv = wb.finish(xv, unheads(o), mv, (cache.ctx_k[i], cache.ctx_v[i]))
-            return self.value.head(xv, ev).float()
+            return self.value.head(xv, ev).float()[:, -value_in.shape[1]:]
 
     # ------------------------------------------------------------------ training
     def training_loss(self, batch: dict, generator=None, lam: float | None = None,
@@ -257,7 +306,14 @@ class WVM(nn.Module):
             noise = torch.randn(B, device=dev, generator=generator) * cfg.prefix_noise
             prefix = torch.where(at_start | swap, prefix, prefix + noise)
         value_in = torch.cat([prefix[:, None], y_tau], 1)
-        out = self(cur, batch["text"], batch.get("text_lens"), value_in, t_value, fut_in, t_fut)
+        pix = batch.get("pix")
+        if pix is not None and cfg.value_pixels and cfg.pixel_shift > 0:  # drawn after the others, as prefix_noise
+            pix = random_shift(pix.to(dev), cfg.pixel_shift, generator)
+        drop = None
+        if cfg.value_video_dropout > 0:  # drawn last: the other draws stay those of no dropout
+            drop = torch.rand(B, device=dev, generator=generator) < cfg.value_video_dropout
+        out = self(cur, batch["text"], batch.get("text_lens"), value_in, t_value, fut_in, t_fut, pix=pix,
+                   drop_video=drop)
         pred = out["value"][:, 1:]                       # loss on the H chunk tokens only
         if cfg.head == "flow":
             value_loss = F.mse_loss(pred[..., 0], chunk - eps_v)
@@ -291,15 +347,15 @@ class WVM(nn.Module):
     @torch.no_grad()
     def predict_values(self, cur, text, text_lens, prefix, steps: int = 1, samples: int = 1,
                        generator=None, clamp: bool = False, cache: VideoCache | None = None,
-                       noise: torch.Tensor | None = None):
+                       noise: torch.Tensor | None = None, pix=None):
         """-> [B, samples, H] value chunk predictions for the current latent ``cur``.
 
-        ``cache`` (from :meth:`build_cache`) replaces ``cur``/``text``; ``noise`` [B, S, H]
+        ``cache`` (from :meth:`build_cache`) replaces ``cur``/``text``/``pix``; ``noise`` [B, S, H]
         replaces drawing ``samples`` noise chunks from ``generator`` (flow head: Euler from it).
         The HL-Gauss head decodes the expectation once per window (noise and steps unused).
         """
         B, H = prefix.shape[0], self.cfg.h
-        cache = cache or self.build_cache(cur, text, text_lens)
+        cache = cache or self.build_cache(cur, text, text_lens, pix=pix)
         dev = cache.k[0].device
         if noise is not None:
             samples = noise.shape[1]

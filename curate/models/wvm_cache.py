@@ -9,18 +9,24 @@ from dataclasses import dataclass
 @dataclass
 class VideoCache:
     """Per-layer current-video keys/values (after norm + RoPE) [B, heads, Lc, d] and the value
-    stream's per-layer text cross-attention keys/values [B, heads_v, text_len, d_v]."""
+    stream's per-layer text cross-attention keys/values [B, heads_v, text_len, d_v]; ``pix``: the
+    anchor frames' pixel tokens [B, P, D_v] (``value_pixels``) or None."""
     k: list
     v: list
     ctx_k: list
     ctx_v: list
+    pix: object = None
+
+    def map(self, fn) -> "VideoCache":
+        """The cache with ``fn`` applied to every tensor (rows picked, repeated, ...)."""
+        return VideoCache([fn(x) for x in self.k], [fn(x) for x in self.v], [fn(x) for x in self.ctx_k],
+                          [fn(x) for x in self.ctx_v], None if self.pix is None else fn(self.pix))
 
     def repeat(self, n: int) -> "VideoCache":
         if n == 1:
             return self
         # one window (exact scoring): its samples share the same keys/values -> broadcast views
-        r = lambda xs: [x.expand(n, *x.shape[1:]) if x.shape[0] == 1 else x.repeat_interleave(n, dim=0) for x in xs]
-        return VideoCache(r(self.k), r(self.v), r(self.ctx_k), r(self.ctx_v))
+        return self.map(lambda x: x.expand(n, *x.shape[1:]) if x.shape[0] == 1 else x.repeat_interleave(n, dim=0))
 
 
 @dataclass

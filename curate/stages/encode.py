@@ -26,6 +26,9 @@ the source root, mapped through the frame store's ``source_index``). Episodes wi
 the labels file does not cover falls back to that default rule (``encoded.parquet`` records
 each episode's ``label_source``).
 
+With ``model.arch.value_pixels`` every value window also stores its anchor frame (the pixels the
+value stream's ``PixelStem`` reads; :mod:`curate.shards`).
+
 Which sources and episodes (``sources[i].role`` / ``value_episodes``, :mod:`curate.value.roles`):
 ``encode.purpose: value`` (default) encodes the value-training windows; ``pretrain`` (what
 ``curate pretrain video`` / ``curate fit`` run into ``<output>/pretrain/encode``) encodes every
@@ -65,6 +68,13 @@ def encode_config(recipe: dict) -> dict:
 def encoder_config(recipe: dict) -> dict:
     m = recipe.get("model") or {}
     return {k: m.get(k, v) for k, v in MODEL_ENCODER_DEFAULTS.items()}
+
+
+def stores_pixels(recipe: dict, purpose: str = "value") -> bool:
+    """Whether value windows carry their anchor frame (``pix``): the recipe's WVM reads pixels
+    (``model.arch.value_pixels``); world-model pretraining windows never need them."""
+    arch = (recipe.get("model") or {}).get("arch") or {}
+    return purpose == "value" and bool(arch.get("value_pixels"))
 
 
 def _key_seed(episode_key: str) -> int:
@@ -146,6 +156,7 @@ class EncodeStage(Stage):
         self.cpus_per_worker = float(self.enc["cpus_per_worker"])
         self.max_workers = self.enc["max_workers"]
         self.labels = {s["name"]: progress_labels_path(s) for s in recipe["sources"]}
+        self.pixels = stores_pixels(recipe, self.enc["purpose"])
         self._planned: list[dict] = []
         # checked here, before `curate ingest` does any work, not after it
         if self.enc["vae_mode"] not in ("window", "episode"):
@@ -174,6 +185,8 @@ class EncodeStage(Stage):
             enc.pop("copies"), enc.pop("shift")
         cfg = {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
                "resolution": list(self.recipe.get("resolution", [])), "ingest_config_hash": ingest_hash}
+        if self.pixels:  # only then: the hash of earlier outputs stays as it was
+            cfg["anchor_frames"] = True
         sel = selection_config(self.recipe, self.enc["purpose"])  # None (the default) keeps old hashes
         return cfg if sel is None else {**cfg, "selection": sel}
 
@@ -344,15 +357,18 @@ class EncodeWorker(Worker):
                         pats = [choose_pattern(window_pattern_rng(st.seed, key, a, c), float(enc["rewind_ratio"]),
                                                float(enc["plateau_ratio"])) for a in anchors]
                         clips, values = window_clips(T, progress, anchors, pats, H)
-                        cur, fut = encode_windows(self.vae, shift_frames(frames, *shift), anchors, pats,
+                        shifted = shift_frames(frames, *shift)
+                        cur, fut = encode_windows(self.vae, shifted, anchors, pats,
                                                   enc["vae_mode"], batch_size=int(enc["batch_size"]),
                                                   device=self.device)
+                        pix = torch.from_numpy(shifted[clips[:, H]]) if st.pixels else None  # anchor frames
                         for i, (a, p) in enumerate(zip(anchors, pats)):
                             m = {"episode_key": key, "dataset": ep["dataset"], "anchor": int(a), "T": T,
                                  "values": [float(x) for x in values[i]], "pattern": p,
                                  "clip": [int(x) for x in clips[i]], "task_key": ep["task_key"],
                                  "label_source": origin, **({"copy": c, "shift": list(shift)} if c else {})}
-                            writer.add(sample_key(key, a, p, c), encode_sample(cur[i], fut[i], m, dtype))
+                            writer.add(sample_key(key, a, p, c),
+                                       encode_sample(cur[i], fut[i], m, dtype, None if pix is None else pix[i]))
                     row["windows"] = len(anchors) * int(enc["copies"])
                     result.records.append(row)
                     result.items_ok += 1

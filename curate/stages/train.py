@@ -70,6 +70,9 @@ from .train_launch import _fit_ray, _ray_loop  # noqa: F401
 from .train_validation import _annotations, _ingest_dir, run_validation, validate, validation_episodes  # noqa: F401
 from ..storage import is_remote, local_copy
 
+NO_PIXELS_LINE = ("model.arch.value_pixels: the training shards carry no anchor frames (pix); encode them with "
+                  "this recipe (`curate ingest --overwrite`, or a new output folder) so each window stores its frame")
+
 log = logging.getLogger(__name__)
 
 
@@ -242,6 +245,8 @@ def _run_training(recipe: dict, quiet: bool, rank: int, world: int, out_dir: Pat
                     s, epoch, pos = next(it)
                     samples.append(s)
                 batch = {k: v.to(device) for k, v in collate(samples, table, text_len, cfg.h).items()}
+                if cfg.value_pixels and "pix" not in batch:
+                    raise StageError(NO_PIXELS_LINE)
                 outd = model.training_loss(batch, generator=gen)
                 (outd["loss"] / accum).backward()
                 for k in sums:

@@ -105,7 +105,8 @@ class ShardStream:
 
 def collate(samples: list[dict], text_table: dict, text_len: int, h: int = 4) -> dict:
     """``prefix_exact`` marks rising windows whose prefix frame precedes the episode (value 0
-    by definition, at inference too: ``model.prefix_keep_start`` never randomizes those)."""
+    by definition, at inference too: ``model.prefix_keep_start`` never randomizes those);
+    ``pix`` [B, R, R', 3] uint8 when every sample carries its anchor frame."""
     import torch
 
     from ..models.text import pad_embeddings  # why local: curate.models loads torch
@@ -113,8 +114,11 @@ def collate(samples: list[dict], text_table: dict, text_len: int, h: int = 4) ->
     embs = [text_table[s["meta"]["task_key"]] for s in samples]
     text, lens = pad_embeddings(embs, text_len)
     exact = [s["meta"].get("pattern", "rising") == "rising" and int(s["meta"]["anchor"]) < h for s in samples]
-    return {"cur": torch.stack([s["cur"] for s in samples]), "fut": torch.stack([s["fut"] for s in samples]),
-            "values": torch.stack([s["values"] for s in samples]), "text": text, "text_lens": lens,
-            "prefix_exact": torch.tensor(exact)}
+    batch = {"cur": torch.stack([s["cur"] for s in samples]), "fut": torch.stack([s["fut"] for s in samples]),
+             "values": torch.stack([s["values"] for s in samples]), "text": text, "text_lens": lens,
+             "prefix_exact": torch.tensor(exact)}
+    if all("pix" in s for s in samples):  # anchor frames, for a model.arch.value_pixels WVM
+        batch["pix"] = torch.stack([s["pix"] for s in samples])
+    return batch
 
 

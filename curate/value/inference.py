@@ -148,16 +148,16 @@ class EngineStats:
 # ----------------------------------------------------------------------------- model calls
 def _cache_rows(cache, idx: list[int] | slice):
     pick = (lambda x: x[idx]) if isinstance(idx, slice) else (lambda x: x.index_select(0, torch.tensor(idx, device=x.device)))
-    return VideoCache([pick(x) for x in cache.k], [pick(x) for x in cache.v],
-                      [pick(x) for x in cache.ctx_k], [pick(x) for x in cache.ctx_v])
+    return cache.map(pick)
 
 
 def _cat_caches(caches: list):
     if len(caches) == 1:
         return caches[0]
     cat = lambda xs: [torch.cat(parts, 0) for parts in zip(*xs)]
+    pix = None if caches[0].pix is None else torch.cat([c.pix for c in caches], 0)
     return VideoCache(cat([c.k for c in caches]), cat([c.v for c in caches]),
-                      cat([c.ctx_k for c in caches]), cat([c.ctx_v for c in caches]))
+                      cat([c.ctx_k for c in caches]), cat([c.ctx_v for c in caches]), pix)
 
 
 def _cat_text_kv(kvs: list):
@@ -264,18 +264,21 @@ class ScoringEngine:
             # concatenates the blocks of every due episode into one video-stream call
             enc = [self._encode_block(s) for s in g]
             curs = torch.cat([c for _, c in enc], 0)
+            pix = None  # a value_pixels model also reads each window's anchor frame
+            if getattr(self.model.value, "pixel_stem", None) is not None:
+                pix = torch.from_numpy(np.concatenate([s.ep.frames[np.asarray(a, np.int64)] for s, (a, _) in zip(g, enc)]))
             if self.cfg.text_cache:
                 for s in g:
                     if s.text_kv is None:
                         s.text_kv = self._text_kv(s.ep.text)
                 kvs = [s.text_kv.expand(len(a)) for s, (a, _) in zip(g, enc)]
                 tkv = kvs[0] if len(kvs) == 1 else _cat_text_kv(kvs)
-                cache = self.model.build_cache(curs.to(self.device), text_kv=tkv)
+                cache = self.model.build_cache(curs.to(self.device), text_kv=tkv, pix=pix)
             else:
                 texts = [_text_batch(self.model, s.ep.text, len(a), self.device) for s, (a, _) in zip(g, enc)]
                 text = torch.cat([t for t, _ in texts], 0)
                 lens = torch.cat([n for _, n in texts], 0)
-                cache = self.model.build_cache(curs.to(self.device), text, lens)
+                cache = self.model.build_cache(curs.to(self.device), text, lens, pix=pix)
                 self.stats.text_calls += 1
             self.stats.video_calls += 1
             off = 0

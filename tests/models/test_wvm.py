@@ -274,3 +274,71 @@ def test_prefix_noise_perturbs_only_kept_prefixes():
     assert torch.allclose(loss(noisy, 1.0), loss(plain, 1.0))
     batch["prefix_exact"] = torch.tensor([True, True])
     assert torch.allclose(loss(noisy, 0.0), loss(plain, 0.0))
+
+
+def _pix(B=2, R=32, seed=3):
+    return torch.randint(0, 256, (B, R, R, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+
+
+def test_value_pixels_are_read_cached_and_trained():
+    """model.arch.value_pixels: the anchor frame's pixel tokens change the values, the cached
+    scoring path equals the full forward, gradients reach the stem, and a missing frame is an error."""
+    m = _model(value_pixels=True, pixel_grid=2)
+    cur, fut, text, lens, vin, tv, tf = _inputs()
+    pix = _pix()
+    with torch.no_grad():
+        full = m(cur, text, lens, vin, tv, fut, tf, pix=pix)["value"]
+        other = m(cur, text, lens, vin, tv, fut, tf, pix=pix.flip(1))["value"]
+        video_a = m(cur, text, lens, vin, tv, fut, tf, pix=pix)["video"]
+        video_b = m(cur, text, lens, None, None, fut, tf)["video"]
+        cache = m.build_cache(cur, text, lens, pix=pix)
+        cached = m.value_forward(cache, vin, tv)
+        cached3 = m.value_forward(cache.repeat(3), vin.repeat_interleave(3, 0), tv.repeat_interleave(3, 0))
+    assert full.shape == (2, 5, 1) and cache.pix.shape == (2, 4, m.cfg.value_dim)
+    assert not torch.allclose(full, other)                       # the pixels are read
+    assert torch.equal(video_a, video_b)                          # the video stream never sees them
+    torch.testing.assert_close(cached, full, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(cached3[::3], full, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="value_pixels"):
+        m.build_cache(cur, text, lens)
+    m.train()
+    batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5), text=text, text_lens=lens, pix=pix)
+    m.training_loss(batch, generator=torch.Generator().manual_seed(0))["loss"].backward()
+    assert m.value.pixel_stem.cnn[0].weight.grad.abs().sum() > 0
+    # without the switch there is no stem and the state dict is the paper's
+    assert _model().value.pixel_stem is None and not any("pixel_stem" in k for k in _model().state_dict())
+
+
+def test_random_shift_translates_with_replicated_edges():
+    from curate.models.wvm import random_shift
+    from curate.value.augment import shift_frames
+
+    x = _pix(B=4, R=9)
+    g = torch.Generator().manual_seed(5)
+    d = torch.randint(-2, 3, (4, 2), generator=torch.Generator().manual_seed(5))  # the draws random_shift makes
+    y = random_shift(x, 2, g)
+    assert y.dtype == torch.uint8 and y.shape == x.shape
+    for i in range(4):  # the same translation as the encode-time augmentation of a copy
+        want = shift_frames(x[i:i + 1].numpy(), int(d[i, 0]), int(d[i, 1]))[0]
+        assert (y[i].numpy() == want).all()
+    assert not torch.equal(y, x)
+
+
+def test_value_video_dropout_hides_the_video_tokens_from_dropped_windows():
+    m = _model(value_pixels=True, pixel_grid=2)
+    cur, fut, text, lens, vin, tv, tf = _inputs()
+    pix = _pix()
+    drop = torch.tensor([True, False])
+    with torch.no_grad():
+        a = m(cur, text, lens, vin, tv, fut, tf, pix=pix, drop_video=drop)
+        b = m(cur * 2 + 1, text, lens, vin, tv, fut, tf, pix=pix, drop_video=drop)
+        c = m(cur, text, lens, vin, tv, fut, tf, pix=pix)
+    torch.testing.assert_close(a["value"][0], b["value"][0])          # the dropped window ignores the video
+    assert not torch.allclose(a["value"][1], b["value"][1])            # the other one reads it
+    torch.testing.assert_close(a["value"][1], c["value"][1], atol=1e-5, rtol=1e-5)
+    assert torch.equal(a["video"], c["video"])                         # the video stream is untouched
+    m.cfg = dataclasses.replace(m.cfg, value_video_dropout=0.5)
+    m.train()
+    batch = dict(cur=cur, fut=fut, values=torch.rand(2, 5), text=text, text_lens=lens, pix=pix)
+    out = m.training_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out["loss"])

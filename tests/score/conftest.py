@@ -10,13 +10,13 @@ TEXT_SPEC = "text-tiny"
 RES = 64  # frames 64x64 -> latents 4x4 -> 4 video tokens
 
 
-def tiny_model(seed: int = 0):
+def tiny_model(seed: int = 0, **arch):
     from curate.models.configs import get_wvm_config
     from curate.models.wvm import WVM
 
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        m = WVM(get_wvm_config("wvm-tiny", video_init="scratch")).eval()
+        m = WVM(get_wvm_config("wvm-tiny", arch or None, video_init="scratch")).eval()
         with torch.no_grad():  # the head is zero-initialised: make the output depend on the input
             for p in m.value.head.parameters():
                 p.normal_(0, 0.2)

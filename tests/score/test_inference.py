@@ -158,3 +158,29 @@ def test_text_kv_cache_equals_uncached(mv, eps, exact):
     list(eng.run(eps + same))
     assert eng.stats.text_calls == len(eps)  # the three 'dup' episodes reuse eps[0]'s keys/values
     assert eng.stats.video_calls > eng.stats.text_calls
+
+
+@pytest.mark.parametrize("batch_size,exact", [(1, True), (3, False)])
+def test_pixel_model_reads_each_windows_anchor_frame(eps, batch_size, exact):
+    """model.arch.value_pixels: the engine gives window t the frame o[t] (what encode stores),
+    in exact and in fast mode; the reference is the plain chained loop with pix = frames[t]
+    (and with the frame before it, o[t-1], the values differ: the pixels are read)."""
+    from curate.models.text import pad_embeddings
+
+    m, vae = tiny_model(value_pixels=True, pixel_grid=2), tiny_vae()
+    enc = window_encoder()
+
+    def reference(ep, lag):
+        avg = OverlapAverager(len(ep.frames))
+        text, lens = pad_embeddings([ep.text], m.cfg.video.text_len)
+        for t in score_anchors(len(ep.frames)):
+            pix = torch.from_numpy(ep.frames[[max(int(t) - lag, 0)]])
+            cache = m.build_cache(enc(vae, ep.frames, np.array([t]), 4), text, lens, pix=pix)
+            y = predict_chunks(m, cache, torch.tensor([avg.prefix(int(t))]), window_noise(0, ep.key, int(t), 1, 4)[None])
+            avg.add(int(t), y[0, 0].double().numpy())
+        return avg.estimate()
+
+    got = {r.key: r for r in score_episodes(m, vae, eps[:3], InferenceConfig(batch_size=batch_size, exact=exact))}
+    for ep in eps[:3]:
+        np.testing.assert_allclose(got[ep.key].values, reference(ep, 0), atol=1e-5)
+    assert not np.allclose(got[eps[2].key].values, reference(eps[2], 1), atol=1e-4)
