@@ -42,8 +42,10 @@ model:                          # the paper's configuration: pretrained video st
     value_dim: 48
     value_ffn_dim: 96
     value_pixels: true          # + the anchor frame's pixels as value tokens (not in the paper): at 64 px the VAE
-                                # latents lose small objects; on robosuite this lifted Retry-VOC 0.54 -> 0.90
-                                # (docs/results.md, "The anchor frame's pixels"); ~1.6x the CPU per value step
+                                # latents lose small objects and where a still arm is in the task
+    value_video_dropout: 0.25   # a quarter of the training windows' value tokens see no video token: without it
+                                # the value stream ignored the pixels in 2 of 4 runs (docs/results.md, "The anchor
+                                # frame's pixels"); ~1.6x the CPU per value step with the pixels
   vae: vae-small                # width preset; curate fit sets model.vae_path: <output>/pretrain/vae
   text: text-tiny
   lam: 1.0                      # video co-training on (~1.3x the CPU of a λ = 0 step: benchmarks/lambda_cost.py)

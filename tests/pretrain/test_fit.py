@@ -13,10 +13,12 @@ from curate.cli import main
 
 
 def fit_recipe(out: str, sources: list[dict]) -> dict:
-    """The smallest `curate fit` recipe: 32-px frames, every step 3 optimizer steps."""
+    """The smallest `curate fit` recipe: 32-px frames, every step 3 optimizer steps; the value
+    stream reads the anchor frames, as in recipes/own_data.yaml."""
     small = {"steps": 3, "batch_size": 2, "warmup_steps": 1, "checkpoint_every": 2, "threads": 1}
     return {"output": out, "resolution": [32, 32], "sources": sources, "encode": {"window_stride": 2},
-            "model": {"preset": "wvm-tiny", "lam": 1.0},
+            "model": {"preset": "wvm-tiny", "lam": 1.0,
+                      "arch": {"value_pixels": True, "pixel_grid": 2, "value_video_dropout": 0.25}},
             "pretrain": {"vae": {**small, "crop": 16, "spatial_compression": 8}, "video": {**small, "shuffle_buffer": 4}},
             "train": {**small, "checkpoint_every": 0}}
 
@@ -56,6 +58,12 @@ def test_fit_end_to_end_then_score_and_rerun_skips(tmp_path, ray_local):
     val = pq.read_table(out / "encode" / "encoded.parquet").to_pylist()
     cat = {r["episode_key"]: r for r in pq.read_table(out / "ingest" / "episodes.parquet").to_pylist()}
     assert pre == {"expert", "mixed"}
+    # value windows carry their anchor frame for the pixel stem, world-model pretraining windows do not
+    from curate.framestore import iter_samples
+    from curate.shards import decode_sample, shard_paths
+
+    first = lambda d: decode_sample(next(iter_samples(shard_paths(d)[0])))
+    assert "pix" in first(out / "encode") and "pix" not in first(out / "pretrain" / "encode")
     assert sorted((cat[r["episode_key"]]["dataset"], cat[r["episode_key"]]["episode_index"]) for r in val) == [
         ("expert", 0), ("expert", 1)]
     rows = [json.loads(x) for x in (out / "train" / "log.jsonl").read_text().splitlines()]
