@@ -72,7 +72,8 @@ METRICS = ("hesitation_rmse", "retry_voc", "expert_voc")
 LABEL = {"hesitation_rmse": "Hesitation-RMSE ↓", "retry_voc": "Retry-VOC ↑", "expert_voc": "Expert-VOC ↑"}
 PRETRAINED = ("pretrained", "no-video-loss", "frozen", "p0", "p1", "hl-gauss")
 PIXELS = ("pixels", "pixels-vdrop")          # + the anchor frame as value tokens; their windows store it
-DOMAIN = ("scratch",) + PIXELS + PRETRAINED  # the columns on the domain VAE of `curate pretrain vae`
+SCRATCH = ("scratch",) + PIXELS              # video stream from random weights: no `curate pretrain video`
+DOMAIN = SCRATCH + PRETRAINED                 # the columns on the domain VAE of `curate pretrain vae`
 COLUMNS = ("linear", "cnn", "wvm-demo") + DOMAIN
 
 # wall-clock budget of the value step per column (minutes, 2 shared CPU cores); steps are set to fit
@@ -125,7 +126,7 @@ def column_sections(col: str, seed: int, out: Path) -> tuple[dict, dict, dict]:
     if col == "wvm-demo":
         return model, train, encode
     pre = out / "pretrain" / f"s{seed}" / "pretrain"
-    if col == "scratch" or col in PIXELS:
+    if col in SCRATCH:
         model = {**model, "vae_path": str(pre / "vae"), "lam": 1.0}
         if col in PIXELS:  # + the anchor frame's pixels as value tokens (model.arch.value_pixels)
             model["arch"] = {**(model.get("arch") or {}), "value_pixels": True,
@@ -446,7 +447,7 @@ def main(argv=None) -> int:
                 name = f"{setting}_s{seed}"
                 if col in DOMAIN:
                     pre = pretrain(run, a.data, a.out, seed if a.pretrain_seed is None else a.pretrain_seed,
-                                   a.k[0], a.tasks, video=col != "scratch" and col not in PIXELS)
+                                   a.k[0], a.tasks, video=col not in SCRATCH)
                     if "skipped" in pre:
                         skipped[col] = pre["skipped"]
                         print(f"[world_prior] {col}: skipped: {pre['skipped']}", file=sys.stderr)

@@ -64,6 +64,7 @@ from torch.utils.checkpoint import checkpoint
 
 from .wan_dit import DiTConfig, WanDiT, unheads
 from .heads import hlgauss_loss, hlgauss_decode, sample_tau
+from ..value.augment import shift_crops
 from .mot import MoTLayer, mot_mask  # noqa: F401
 from .value_dit import ValueDiT  # noqa: F401
 from .wvm_cache import TextKV, VideoCache  # noqa: F401
@@ -108,15 +109,9 @@ class WVMConfig:
 def random_shift(pix: torch.Tensor, max_shift: int, generator=None) -> torch.Tensor:
     """pix [B,R,R',C] each translated by its own random (dx, dy) in [-max_shift, max_shift],
     edges replicated (the CNN reference's augmentation, on the device's generator)."""
-    B, R, W = pix.shape[:3]
     m = int(max_shift)
-    d = torch.randint(-m, m + 1, (B, 2), device=pix.device, generator=generator)
-    p = F.pad(pix.permute(0, 3, 1, 2).float(), (m, m, m, m), mode="replicate")
-    ys = (m - d[:, 1])[:, None] + torch.arange(R, device=pix.device)[None]      # [B, R]
-    xs = (m - d[:, 0])[:, None] + torch.arange(W, device=pix.device)[None]      # [B, W]
-    b = torch.arange(B, device=pix.device)[:, None, None]
-    out = p.permute(0, 2, 3, 1)[b, ys[:, :, None], xs[:, None, :]]              # [B, R, W, C]
-    return out.to(pix.dtype)
+    d = torch.randint(-m, m + 1, (pix.shape[0], 2), device=pix.device, generator=generator)  # (dx, dy)
+    return shift_crops(pix, torch.stack([m - d[:, 1], m - d[:, 0]], 1), m)
 
 
 def video_flow_loss(wan_pred, fut, eps):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+
 
 @dataclass
 class VideoCache:
@@ -21,6 +23,16 @@ class VideoCache:
         """The cache with ``fn`` applied to every tensor (rows picked, repeated, ...)."""
         return VideoCache([fn(x) for x in self.k], [fn(x) for x in self.v], [fn(x) for x in self.ctx_k],
                           [fn(x) for x in self.ctx_v], None if self.pix is None else fn(self.pix))
+
+    @staticmethod
+    def cat(caches: list) -> "VideoCache":
+        """The windows of several caches, in order, as one cache."""
+        if len(caches) == 1:
+            return caches[0]
+        c = lambda xs: [torch.cat(parts, 0) for parts in zip(*xs)]
+        pix = None if caches[0].pix is None else torch.cat([x.pix for x in caches], 0)
+        return VideoCache(c([x.k for x in caches]), c([x.v for x in caches]), c([x.ctx_k for x in caches]),
+                          c([x.ctx_v for x in caches]), pix)
 
     def repeat(self, n: int) -> "VideoCache":
         if n == 1:

@@ -36,7 +36,7 @@ from ..framestore import decode_frames, iter_samples
 from ..manifest import config_digest
 from ..recipe import setting
 from ..stage import StageError
-from ..value.augment import choose_pattern
+from ..value.augment import choose_pattern, random_shifts
 from .ema import WeightEMA
 from .encode import encode_config, encoder_config, episode_progress, progress_labels_path, read_progress_labels
 from .train_config import TRAIN_OUTPUTS, model_config, seed_step, set_lr, train_config, train_out_dir
@@ -125,19 +125,6 @@ def sample_batch(episodes: list[dict], rng: np.random.Generator, B: int, L: int,
         tg.append(e["progress"][idx])
         keys.append(e["task_key"])
     return np.stack(fr), np.stack(tg).astype(np.float32), keys
-
-
-def _shift(x, max_shift: int, gen):
-    """One random translation per window (edge-replicated): x float [B, L, C, R, R]."""
-    import torch
-    from torch.nn import functional as F
-
-    if max_shift <= 0:
-        return x
-    B, L, C, R, W = x.shape
-    p = F.pad(x.reshape(B, L * C, R, W), (max_shift,) * 4, mode="replicate")
-    off = torch.randint(0, 2 * max_shift + 1, (B, 2), generator=gen)
-    return torch.stack([p[b, :, oy:oy + R, ox:ox + W] for b, (oy, ox) in enumerate(off.tolist())]).reshape(x.shape)
 
 
 def run_cnn_training(recipe: dict, overwrite: bool = False, quiet: bool = False, out_dir: Path | None = None,
@@ -235,8 +222,7 @@ def _run_cnn_training(recipe: dict, quiet: bool, claim, out: Path, on_checkpoint
             lr = set_lr(opt, step, t_cfg, total)
             seed_step(gen, seed, "cnn", step)
             fr, tg, keys = sample_batch(episodes, rng, B, L, rewind, plateau)
-            x = torch.from_numpy(fr).permute(0, 1, 4, 2, 3).float()
-            x = _shift(x, int(cfg.shift), gen).permute(0, 1, 3, 4, 2)  # float 0..255 [B, L, R, R, 3]
+            x = random_shifts(torch.from_numpy(fr).float(), int(cfg.shift), gen)  # float 0..255 [B, L, R, R, 3]
             text, lens = pad_embeddings([table[k] for k in keys], cfg.text_len)
             pred = model(x, text, lens)
             loss = torch.nn.functional.mse_loss(pred, torch.from_numpy(tg))

@@ -58,3 +58,30 @@ def shift_frames(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:
     p = np.pad(frames, ((0, 0), (m, m), (m, m), (0, 0)), mode="edge")
     y0, x0 = m - int(dy), m - int(dx)
     return np.ascontiguousarray(p[:, y0:y0 + Hh, x0:x0 + W])
+
+
+def shift_crops(x, origins, max_shift: int):
+    """Batched translation (torch): x [B, ..., R, W, C], row b cut from its frames edge-padded by
+    ``max_shift`` px at ``origins[b]`` = (oy, ox) in [0, 2·max_shift] (max_shift, max_shift: no
+    shift) — the same pixels :func:`shift_frames` gives for (dx, dy) = (max_shift - ox, max_shift - oy)."""
+    import torch  # why local: this module stays numpy-only for the encode and benchmark paths
+
+    B, R, W = x.shape[0], x.shape[-3], x.shape[-2]
+    o = origins.to(x.device).long() - int(max_shift)
+    ys = (o[:, 0:1] + torch.arange(R, device=x.device)).clamp(0, R - 1)   # [B, R]: edge rows repeat
+    xs = (o[:, 1:2] + torch.arange(W, device=x.device)).clamp(0, W - 1)   # [B, W]
+    flat = x.reshape(B, -1, R, W, x.shape[-1])
+    b = torch.arange(B, device=x.device)[:, None, None, None]
+    m = torch.arange(flat.shape[1], device=x.device)[None, :, None, None]
+    return flat[b, m, ys[:, None, :, None], xs[:, None, None, :]].reshape(x.shape)
+
+
+def random_shifts(x, max_shift: int, generator=None):
+    """x [B, ..., R, W, C] (torch), each row translated by its own random offset of up to
+    ±``max_shift`` px, edges replicated (the cnn-baseline's training augmentation)."""
+    import torch  # why local: as above
+
+    if max_shift <= 0:
+        return x
+    origins = torch.randint(0, 2 * int(max_shift) + 1, (x.shape[0], 2), generator=generator)
+    return shift_crops(x, origins, max_shift)

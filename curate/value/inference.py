@@ -151,15 +151,6 @@ def _cache_rows(cache, idx: list[int] | slice):
     return cache.map(pick)
 
 
-def _cat_caches(caches: list):
-    if len(caches) == 1:
-        return caches[0]
-    cat = lambda xs: [torch.cat(parts, 0) for parts in zip(*xs)]
-    pix = None if caches[0].pix is None else torch.cat([c.pix for c in caches], 0)
-    return VideoCache(cat([c.k for c in caches]), cat([c.v for c in caches]),
-                      cat([c.ctx_k for c in caches]), cat([c.ctx_v for c in caches]), pix)
-
-
 def _cat_text_kv(kvs: list):
     cat = lambda parts: [(torch.cat([p[i][0] for p in parts], 0), torch.cat([p[i][1] for p in parts], 0))
                          for i in range(len(parts[0]))]
@@ -302,7 +293,7 @@ class ScoringEngine:
             y = torch.cat(outs, 0)
             self.stats.value_calls += len(slots)
         else:
-            y = predict_chunks(self.model, _cat_caches(rows), prefix, noise, self.cfg.steps, self.cfg.clamp)
+            y = predict_chunks(self.model, VideoCache.cat(rows), prefix, noise, self.cfg.steps, self.cfg.clamp)
             self.stats.value_calls += 1
         y = y.double().cpu().numpy()  # [B, S, h]
         for s, t, yy in zip(slots, anchors, y):
