@@ -15,7 +15,8 @@ Units: one per frame-store shard of the selected episodes (catalog ``status == '
 ``pool`` in ``encode.pools``, default ``['train']``), plus one ``text`` unit. Workers load
 the VAE once per Ray actor (``encode.gpus_per_worker`` GPUs each where there are GPUs).
 
-Windows: anchors :func:`curate.value.windows.train_anchors` (``encode.window_stride``), a
+Windows: anchors :func:`curate.value.windows.train_anchors` (``encode.window_stride``; value
+windows also from frame 0 with ``encode.start_windows``, the default), a
 rewinding pattern per window drawn from a generator seeded by (seed, episode_key, anchor);
 ``encode.copies`` > 1 adds augmented passes over each episode (copy c: its own pattern draws and
 one random translation of up to ``encode.shift`` px, :func:`curate.value.augment.shift_frames`),
@@ -157,6 +158,8 @@ class EncodeStage(Stage):
         self.max_workers = self.enc["max_workers"]
         self.labels = {s["name"]: progress_labels_path(s) for s in recipe["sources"]}
         self.pixels = stores_pixels(recipe, self.enc["purpose"])
+        # L_video gains nothing from chunks before the start: pretraining windows stay as they were
+        self.start_windows = bool(self.enc["start_windows"]) and self.enc["purpose"] == "value"
         self._planned: list[dict] = []
         # checked here, before `curate ingest` does any work, not after it
         if self.enc["vae_mode"] not in ("window", "episode"):
@@ -183,6 +186,8 @@ class EncodeStage(Stage):
         enc.pop("purpose")
         if int(enc["copies"]) == 1:  # no augmented pass: the windows (and the hash of earlier outputs) as before
             enc.pop("copies"), enc.pop("shift")
+        if not self.start_windows:  # the windows of earlier outputs: their hash as before
+            enc.pop("start_windows", None)
         cfg = {"encode": enc, "encoders": self.models, "seed": self.seed, "labels": self.labels,
                "resolution": list(self.recipe.get("resolution", [])), "ingest_config_hash": ingest_hash}
         if self.pixels:  # only then: the hash of earlier outputs stays as it was
@@ -351,7 +356,7 @@ class EncodeWorker(Worker):
                         result.records.append(row)
                         result.items_ok += 1
                         continue
-                    anchors = train_anchors(T, int(enc["window_stride"]), H)
+                    anchors = train_anchors(T, int(enc["window_stride"]), H, start=st.start_windows)
                     for c in range(int(enc["copies"])):  # copy 0: as recorded; then augmented passes
                         shift = copy_shift(st.seed, key, c, int(enc["shift"]))
                         pats = [choose_pattern(window_pattern_rng(st.seed, key, a, c), float(enc["rewind_ratio"]),

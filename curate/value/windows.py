@@ -39,9 +39,15 @@ def window_values(progress: np.ndarray, t: int, h: int = H) -> np.ndarray:
     return out
 
 
-def train_anchors(T: int, stride: int = 1, h: int = H) -> np.ndarray:
-    """Anchors for training windows: every ``stride``-th frame from h-1, always ending at T-1."""
-    first = min(h - 1, T - 1)
+def train_anchors(T: int, stride: int = 1, h: int = H, start: bool = False) -> np.ndarray:
+    """Anchors for training windows: every ``stride``-th frame from h-1 (from 0 with ``start``),
+    always ending at T-1.
+
+    ``start`` adds the windows whose chunk reaches before the first frame (valued 0 there): only
+    they show the model the first frames of an episode as its anchor frame, which is what a
+    window sees when an episode starts with a pause (scoring anchors still start at h-1).
+    """
+    first = 0 if start else min(h - 1, T - 1)
     a = np.arange(first, T, stride)
     if a[-1] != T - 1:
         a = np.append(a, T - 1)

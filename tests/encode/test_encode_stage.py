@@ -36,12 +36,13 @@ def test_shards_bounded_and_complete(encoded):
     assert len(samples) == sum(s["samples"] for s in idx) == rep.summary["windows"]
     keys = [s["key"] for s in samples]
     assert len(set(keys)) == len(keys) and all("." not in k for k in keys)
-    # train pool only: 3 episodes of 9, 14 and 3 frames, stride 2 (always ending at T-1)
+    # train pool only: 3 episodes of 9, 14 and 3 frames, stride 2 from frame 0 (encode.start_windows),
+    # always ending at T-1
     by_ep = {}
     for s in samples:
         by_ep.setdefault(s["meta"]["episode_key"], []).append(s["meta"]["anchor"])
     assert {k: sorted(v) for k, v in by_ep.items()} == {
-        "synth_000000": [3, 5, 7, 8], "synth_000001": [3, 5, 7, 9, 11, 13], "synth_000002": [2]}
+        "synth_000000": [0, 2, 4, 6, 8], "synth_000001": [0, 2, 4, 6, 8, 10, 12, 13], "synth_000002": [0, 2]}
     s = samples[0]
     assert s["cur"].shape == (48, 1, 2, 2) and s["fut"].shape == (48, 1, 2, 2)
     enc = pq.read_table(root / "encode" / "encoded.parquet").to_pylist()
@@ -235,3 +236,23 @@ def test_copies_enter_the_config_hash_only_when_used(encoded):
     h = lambda **e: EncodeStage(root / "encode", tiny_recipe(root, **e), root / "ingest").config_hash()
     assert h() == h(copies=1, shift=7)  # outputs written before encode.copies existed keep their hash
     assert h(copies=2) != h() and h(copies=2, shift=2) != h(copies=2)
+
+
+def test_start_windows_off_gives_the_earlier_windows_and_hash(encoded, tmp_path):
+    """encode.start_windows false: anchors from h-1, as outputs written before the key (whose hash
+    had no such key); pretraining windows never start before h-1."""
+    root, _, _ = encoded
+    stage = lambda **e: EncodeStage(root / "encode", tiny_recipe(root, **e), root / "ingest")
+    old = stage(start_windows=False)
+    assert "start_windows" not in old.config()["encode"] and old.config_hash() != stage().config_hash()
+    r = tiny_recipe(root)
+    r["encode"] = {**r["encode"], "purpose": "pretrain"}
+    assert not EncodeStage(root / "encode", r, root / "ingest").start_windows
+    make_tiny_ingest(tmp_path)
+    _, rep = encode_tiny(tmp_path, start_windows=False)
+    assert rep.exit_code == 0, rep.line()
+    by_ep = {}
+    for s in _all(tmp_path):
+        by_ep.setdefault(s["meta"]["episode_key"], []).append(s["meta"]["anchor"])
+    assert {k: sorted(v) for k, v in by_ep.items()} == {
+        "synth_000000": [3, 5, 7, 8], "synth_000001": [3, 5, 7, 9, 11, 13], "synth_000002": [2]}

@@ -36,6 +36,16 @@ def test_score_anchors_cover_every_frame_and_chain(T, stride):
         score_anchors(T, 5)
 
 
+def test_train_anchors_from_the_start():
+    assert train_anchors(9, 2).tolist() == [3, 5, 7, 8]
+    assert train_anchors(9, 2, start=True).tolist() == [0, 2, 4, 6, 8]
+    assert train_anchors(3, 1, start=True).tolist() == [0, 1, 2]
+    # a start window's chunk reaches before frame 0: valued 0 there, its anchor frame is frame t
+    prog = np.linspace(0.0, 1.0, 9)
+    assert window_values(prog, 0).tolist() == [0.0] * 5
+    assert clip_indices(1, 9)[4] == 1
+
+
 def test_overlap_averager_averages_and_chains():
     avg = OverlapAverager(6)
     assert avg.prefix(3) == 0.0
