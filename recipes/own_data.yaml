@@ -28,6 +28,8 @@ sources:
 ingest: {episodes_per_shard: 16}
 encode:                         # the value windows (paper: rewinding 0.5, plateau 0.1)
   window_stride: 1              # every frame anchors a window: with few episodes, density is what values learn from
+  start_windows: true           # (the default) frames 0..2 anchor windows too: without them a pause at the start of an
+                                # episode was valued as a finished task (docs/results.md, "Start windows")
   # copies: N adds N-1 passes, each shifted up to encode.shift px: N x the encode time. On robosuite, 2 was within
   # noise of 1; 5 gave -0.02 Hesitation-RMSE, retries unchanged, at 3-5x the encode (docs/results.md, "Value-window
   # density", "Five augmented copies")
