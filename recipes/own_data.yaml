@@ -73,7 +73,8 @@ pretrain:
     checkpoint_every: 500
     threads: 1
 train:
-  steps: 4000                   # ~9 min CPU with value_pixels (benchmarks/world_prior.py's value step)
+  steps: 6000                   # ~15 min CPU with value_pixels; 4000 (~10 min) gave Hesitation-RMSE 0.052 against
+                                # 0.038 at 6000 on robosuite (docs/results.md, "Start windows")
   batch_size: 32
   lr: 2.0e-3
   warmup_steps: 200
