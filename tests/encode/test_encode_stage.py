@@ -28,6 +28,14 @@ def _all(root):
     return [s for p in shard_paths(root / "encode") for s in iter_decoded(p)]
 
 
+def _anchors(samples) -> dict:
+    """episode_key -> its windows' anchors, sorted."""
+    by_ep = {}
+    for s in samples:
+        by_ep.setdefault(s["meta"]["episode_key"], []).append(s["meta"]["anchor"])
+    return {k: sorted(v) for k, v in by_ep.items()}
+
+
 def test_shards_bounded_and_complete(encoded):
     root, r, rep = encoded
     idx = read_index(root / "encode")
@@ -38,10 +46,7 @@ def test_shards_bounded_and_complete(encoded):
     assert len(set(keys)) == len(keys) and all("." not in k for k in keys)
     # train pool only: 3 episodes of 9, 14 and 3 frames, stride 2 from frame 0 (encode.start_windows),
     # always ending at T-1
-    by_ep = {}
-    for s in samples:
-        by_ep.setdefault(s["meta"]["episode_key"], []).append(s["meta"]["anchor"])
-    assert {k: sorted(v) for k, v in by_ep.items()} == {
+    assert _anchors(samples) == {
         "synth_000000": [0, 2, 4, 6, 8], "synth_000001": [0, 2, 4, 6, 8, 10, 12, 13], "synth_000002": [0, 2]}
     s = samples[0]
     assert s["cur"].shape == (48, 1, 2, 2) and s["fut"].shape == (48, 1, 2, 2)
@@ -251,8 +256,5 @@ def test_start_windows_off_gives_the_earlier_windows_and_hash(encoded, tmp_path)
     make_tiny_ingest(tmp_path)
     _, rep = encode_tiny(tmp_path, start_windows=False)
     assert rep.exit_code == 0, rep.line()
-    by_ep = {}
-    for s in _all(tmp_path):
-        by_ep.setdefault(s["meta"]["episode_key"], []).append(s["meta"]["anchor"])
-    assert {k: sorted(v) for k, v in by_ep.items()} == {
+    assert _anchors(_all(tmp_path)) == {
         "synth_000000": [3, 5, 7, 8], "synth_000001": [3, 5, 7, 9, 11, 13], "synth_000002": [2]}
