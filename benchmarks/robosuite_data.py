@@ -13,7 +13,9 @@ Pools (every seed is a function of (pool, task, episode number), fixed here befo
 * ``eval/<task>``      held-out evaluation: ``--n-eval`` each of expert, hesitation, retry
   (half missed, half dropped) on new scenes 3_000_000 + ...;
 * ``confirm/<task>``   a second evaluation set like ``eval`` on scenes 4_000_000 + ..., made after a
-  sweep has chosen a configuration on ``eval``: the figure for the chosen one is measured here.
+  sweep has chosen a configuration on ``eval``: the figure for the chosen one is measured here;
+* ``final/<task>``     a third set like ``eval`` on scenes 5_000_000 + ..., made (2026-12-25) after
+  ``confirm`` too had been used to choose a setting: scored once, for the shipped recipe only.
 
 Each dataset folder ``<pool>/<task>`` is a LeRobot v3.0 dataset (``observation.images.agentview``
 AV1 video at ``--res`` px, ``observation.state``, ``action`` at 10 fps) with
@@ -38,8 +40,9 @@ from pathlib import Path
 import numpy as np
 
 TASKS = ("Lift", "PickPlaceCan", "Stack")
-POOLS = ("eval", "value", "pretrain", "confirm")
-SCENE_BASE = {"pretrain": 1_000_000, "value": 2_000_000, "eval": 3_000_000, "confirm": 4_000_000}
+POOLS = ("eval", "value", "pretrain", "confirm", "final")  # append only: the index seeds the oracle
+SCENE_BASE = {"pretrain": 1_000_000, "value": 2_000_000, "eval": 3_000_000, "confirm": 4_000_000,
+              "final": 5_000_000}
 SUBSAMPLE = 2  # 20 Hz control → 10 fps frames
 
 
@@ -47,7 +50,7 @@ def plan(pool: str, task: str, k: int, n_eval: int, n_pretrain: int) -> list[dic
     """The episode list of one (pool, task): behaviour, retry kind, scene seed, oracle rng seed."""
     if pool == "value":
         modes = [("expert", None)] * k
-    elif pool in ("eval", "confirm"):
+    elif pool in ("eval", "confirm", "final"):
         modes = ([("expert", None)] * n_eval + [("hesitation", None)] * n_eval
                  + [("retry", "missed" if i % 2 == 0 else "dropped") for i in range(n_eval)])
     else:  # pretrain: a third each, retries alternating
