@@ -53,11 +53,14 @@ model:                          # the paper's configuration: pretrained video st
   lam: 1.0                      # video co-training on (~1.3x the CPU of a λ = 0 step: benchmarks/lambda_cost.py)
   prefix_p: 0.5
   prefix_keep_start: true       # the prefix before the first frame is exactly 0 at inference: never randomized
+  prefix_noise: 0.05            # noise on the training prefixes, since scoring chains the model's own estimates (not in
+                                # the paper): without it the curate fit model's Hesitation-RMSE was 0.006-0.011 higher
+                                # (docs/results.md, "`curate fit` at 6000 value steps")
   # curate fit sets wan_dir: <output>/pretrain/video and video_init: wan (the pretrained stream)
 pretrain:
   vae:
     spatial_compression: 8      # 64 px -> an 8x8 latent grid (16x, Wan2.2's, leaves 4x4)
-    steps: 600                  # ~1.4 s CPU per step at 8x (0.7 s at 16x): the costliest pretraining step
+    steps: 600                  # ~1-1.4 s CPU per step at 8x (0.7 s at 16x): the costliest pretraining step
     batch_size: 16
     crop: 32                    # random 32-px crops: 4x cheaper steps than whole 64-px frames
     motion_weight: 10           # weight what moves (arm, gripper, objects) over the static scene
@@ -73,8 +76,8 @@ pretrain:
     checkpoint_every: 500
     threads: 1
 train:
-  steps: 6000                   # ~15 min CPU with value_pixels; 4000 (~10 min) gave Hesitation-RMSE 0.052 against
-                                # 0.038 at 6000 on robosuite (docs/results.md, "Start windows")
+  steps: 6000                   # 9 min on an idle core with value_pixels (~15 min CPU on a busy box); 4000 gave
+                                # Hesitation-RMSE 0.052 against 0.038 at 6000 on robosuite (docs/results.md, "Start windows")
   batch_size: 32
   lr: 2.0e-3
   warmup_steps: 200
