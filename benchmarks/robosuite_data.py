@@ -15,7 +15,7 @@ Pools (every seed is a function of (pool, task, episode number), fixed here befo
 * ``confirm/<task>``   a second evaluation set like ``eval`` on scenes 4_000_000 + ..., made after a
   sweep has chosen a configuration on ``eval``: the figure for the chosen one is measured here;
 * ``final/<task>``     a third set like ``eval`` on scenes 5_000_000 + ..., made (2026-12-25) after
-  ``confirm`` too had been used to choose a setting: scored once, for the shipped recipe only.
+  ``confirm`` too had been used to choose a setting: each model scored on it once.
 
 Each dataset folder ``<pool>/<task>`` is a LeRobot v3.0 dataset (``observation.images.agentview``
 AV1 video at ``--res`` px, ``observation.state``, ``action`` at 10 fps) with

@@ -3,8 +3,9 @@
 #   curate score recipes/own_data.yaml --checkpoint out/own/train/final --ingest out/own/ingest
 #   curate filter out/own/quality --top 0.7
 # Every step resumes after a kill and a rerun skips what is done (out/own/fit.json says which).
-# Step budgets below are starting settings, not yet tuned by the world-prior benchmark
-# (benchmarks/world_prior.py; measured times in docs/results.md).
+# Settings and budgets are those measured on robosuite (90 unlabeled + 90 expert episodes, 64 px): `curate fit`
+# took 25.5 min on 2 idle cores and its model scored Hesitation-RMSE 0.033, Retry-VOC 0.87, Expert-VOC 0.99 on
+# held-out scenes (docs/results.md, "World prior on robosuite" and "`curate fit` at 6000 value steps").
 output: out/own
 seed: 0
 resolution: [64, 64]            # multiples of 16; 64 px keeps everything CPU-sized
