@@ -4,8 +4,8 @@
 #   curate filter out/own/quality --top 0.7
 # Every step resumes after a kill and a rerun skips what is done (out/own/fit.json says which).
 # Settings and budgets are those measured on robosuite (90 unlabeled + 90 expert episodes, 64 px): `curate fit`
-# took 25.5 min on 2 idle cores and its model scored Hesitation-RMSE 0.033, Retry-VOC 0.87, Expert-VOC 0.99 on
-# held-out scenes (docs/results.md, "World prior on robosuite" and "`curate fit` at 6000 value steps").
+# took 24-26 min on 2 idle cores; on held-out scenes two seeds scored Hesitation-RMSE 0.033-0.034, Retry-VOC
+# 0.87-0.91, Expert-VOC 0.99 and a third 0.064 / 0.72 / 0.955 (docs/results.md, "`curate fit` at 6000 value steps").
 output: out/own
 seed: 0
 resolution: [64, 64]            # multiples of 16; 64 px keeps everything CPU-sized
