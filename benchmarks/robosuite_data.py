@@ -41,6 +41,7 @@ import numpy as np
 
 TASKS = ("Lift", "PickPlaceCan", "Stack")
 POOLS = ("eval", "value", "pretrain", "confirm", "final")  # append only: the index seeds the oracle
+EVAL_POOLS = ("eval", "confirm", "final")  # held-out sets: expert, hesitation and retry episodes alike
 SCENE_BASE = {"pretrain": 1_000_000, "value": 2_000_000, "eval": 3_000_000, "confirm": 4_000_000,
               "final": 5_000_000}
 SUBSAMPLE = 2  # 20 Hz control → 10 fps frames
@@ -50,7 +51,7 @@ def plan(pool: str, task: str, k: int, n_eval: int, n_pretrain: int) -> list[dic
     """The episode list of one (pool, task): behaviour, retry kind, scene seed, oracle rng seed."""
     if pool == "value":
         modes = [("expert", None)] * k
-    elif pool in ("eval", "confirm", "final"):
+    elif pool in EVAL_POOLS:
         modes = ([("expert", None)] * n_eval + [("hesitation", None)] * n_eval
                  + [("retry", "missed" if i % 2 == 0 else "dropped") for i in range(n_eval)])
     else:  # pretrain: a third each, retries alternating

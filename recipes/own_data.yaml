@@ -3,9 +3,8 @@
 #   curate score recipes/own_data.yaml --checkpoint out/own/train/final --ingest out/own/ingest
 #   curate filter out/own/quality --top 0.7
 # Every step resumes after a kill and a rerun skips what is done (out/own/fit.json says which).
-# Settings and budgets are those measured on robosuite (90 unlabeled + 90 expert episodes, 64 px): `curate fit`
-# took 24-26 min on 2 idle cores; on held-out scenes two seeds scored Hesitation-RMSE 0.033-0.034, Retry-VOC
-# 0.87-0.91, Expert-VOC 0.99 and a third 0.064 / 0.72 / 0.955 (docs/results.md, "`curate fit` at 6000 value steps").
+# Settings and budgets are those measured on robosuite, 90 unlabeled + 90 expert episodes at 64 px (times and
+# scores: README "Train a small WVM on your own data"; docs/results.md, "`curate fit` at 6000 value steps").
 output: out/own
 seed: 0
 resolution: [64, 64]            # multiples of 16; 64 px keeps everything CPU-sized
